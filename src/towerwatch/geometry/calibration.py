@@ -64,7 +64,7 @@ def perturbed(cam: Camera, names: tuple[str, ...], delta: Array) -> Camera:
         else:
             raise KeyError(f"unknown camera parameter {name!r}")
     R = rotation_from_vector(w) @ cam.R if np.any(w) else cam.R
-    return Camera(K, dist, R, cam.t + dt)
+    return Camera.trusted(K, dist, R, cam.t + dt)
 
 
 @dataclass(frozen=True)

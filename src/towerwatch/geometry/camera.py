@@ -70,6 +70,14 @@ class Camera:
         """3x4 projection matrix K [R | t] (ignores distortion)."""
         return self.K @ np.hstack([self.R, self.t[:, None]])
 
+    @classmethod
+    def trusted(cls, K: Array, dist: Array, R: Array, t: Array) -> Camera:
+        """A camera from already-valid float arrays, skipping validation (optimizer inner loops)."""
+        cam = object.__new__(cls)
+        for name, value in (("K", K), ("dist", dist), ("R", R), ("t", t)):
+            object.__setattr__(cam, name, value)
+        return cam
+
     def with_pose(self, R: Array, t: Array) -> Camera:
         """The same intrinsics at another pose."""
         return Camera(self.K, self.dist, R, t)
