@@ -47,8 +47,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # report, don't hide: one line, exit 1 (TOWERWATCH_DEBUG re-raises)
         if os.environ.get("TOWERWATCH_DEBUG"):
             raise
-        print(f"towerwatch {args.command}: internal error: {type(exc).__name__}: {exc}",
-              file=sys.stderr)
+        print(
+            f"towerwatch {args.command}: internal error: {type(exc).__name__}: {exc}",
+            file=sys.stderr,
+        )
         return 1
     if result is not None:
         json.dump(result, sys.stdout, indent=2)

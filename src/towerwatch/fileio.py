@@ -23,7 +23,9 @@ def read_json(path: str | Path, what: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise InputError(f"{what} file {p} is not valid JSON: {exc.msg} at line {exc.lineno}") from None
+        raise InputError(
+            f"{what} file {p} is not valid JSON: {exc.msg} at line {exc.lineno}"
+        ) from None
 
 
 def write_atomic(path: str | Path, data: bytes | str) -> None:

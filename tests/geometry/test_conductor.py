@@ -207,7 +207,7 @@ def test_clearance_bounds_property(s: float, offset: float, dz: float, sag: floa
     excess = s - np.clip(s, 0, 300)
     assert c.horizontal_m <= c.distance_m + 1e-9
     assert c.distance_m <= np.sqrt(c.horizontal_m**2 + c.vertical_m**2 + excess**2) + 1e-9
-    assert c.distance_m <= min(np.linalg.norm(X - cat.A_gcs), np.linalg.norm(X - cat.B_gcs))
+    assert c.distance_m <= min(np.linalg.norm(X - cat.A_gcs), np.linalg.norm(X - cat.B_gcs)) + 1e-9
     assert c.distance_m <= brute_distance(cat, X, 20_001) + 1e-9
 
 

@@ -82,7 +82,9 @@ def _camera_from_dict(d: Any, side: str) -> tuple[Camera, CameraFit | None]:
         cov = d.get("covariance")
         fit = CameraFit(
             rms_px=float(d["rms_px"]),
-            residuals_px={k: (float(v[0]), float(v[1])) for k, v in d.get("residuals_px", {}).items()},
+            residuals_px={
+                k: (float(v[0]), float(v[1])) for k, v in d.get("residuals_px", {}).items()
+            },
             sigma_px=None if d.get("sigma_px") is None else float(d["sigma_px"]),
             param_names=tuple(cov["params"]) if cov else (),
             covariance=np.asarray(cov["matrix"], dtype=np.float64) if cov else None,

@@ -81,7 +81,7 @@ def survey_from_dict(d: Any) -> Survey:
     if d.get("intrinsics") is not None:
         raw = d["intrinsics"]
         if not isinstance(raw, dict) or not set(raw) <= {"left", "right"}:
-            raise InputError("survey.intrinsics: expected {\"left\": ..., \"right\": ...}")
+            raise InputError('survey.intrinsics: expected {"left": ..., "right": ...}')
         intrinsics = {s: intrinsics_from_dict(v, f"survey.intrinsics.{s}") for s, v in raw.items()}
     return Survey((int(size[0]), int(size[1])), tuple(points), intrinsics)
 

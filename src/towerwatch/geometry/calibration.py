@@ -128,9 +128,7 @@ class StereoCalibration:
         return {s: (self.fits[s].rms_px if s in self.fits else None) for s in SIDES}
 
 
-def reprojection_residuals(
-    cam: Camera, survey: Survey, side: Side
-) -> tuple[list[str], Array]:
+def reprojection_residuals(cam: Camera, survey: Survey, side: Side) -> tuple[list[str], Array]:
     """(ids, residuals (N, 2) = projected - observed, pixels) of the markers seen by `side`."""
     ids, xyz, uv = survey.arrays(side)
     if not ids:

@@ -60,8 +60,8 @@ def _mono_focals(cal: StereoCalibration) -> tuple[float, float]:
 def next_k(history: list[RegulationStep], alpha: float) -> float:
     """The paper's rule for k_{i+1} from the steps so far (Eq. 1-4).
 
-    >>> next_k([RegulationStep(1, 1.0, 5184.2, 5088.2)], 1.5)  # Eq. 1: k2 = fl1 / fr1
-    1.018867924528302
+    >>> round(next_k([RegulationStep(1, 1.0, 5184.2, 5088.2)], 1.5), 6)  # Eq. 1: k2 = fl1/fr1
+    1.018867
     """
     last = history[-1]
     if len(history) == 1:

@@ -174,9 +174,7 @@ class _Block:
         return np.concatenate([r, prior])
 
 
-def _make_block(
-    survey: Survey, side: Side, options: ResectionOptions, dropped: set[str]
-) -> _Block:
+def _make_block(survey: Survey, side: Side, options: ResectionOptions, dropped: set[str]) -> _Block:
     ids, xyz, uv = survey.arrays(side)
     keep = [i for i, pid in enumerate(ids) if pid not in dropped]
     ids = [ids[i] for i in keep]
@@ -274,8 +272,9 @@ def _fit_block(block: _Block, options: ResectionOptions) -> CameraFit:
 
 
 def _check_in_front(block: _Block) -> None:
-    behind = [pid for pid, z in zip(block.ids, depth_m(block.cam0, block.xyz), strict=True)
-              if z <= 0]
+    behind = [
+        pid for pid, z in zip(block.ids, depth_m(block.cam0, block.xyz), strict=True) if z <= 0
+    ]
     if behind:
         raise InputError(f"points behind the {block.side} camera", behind)
 

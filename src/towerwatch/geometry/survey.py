@@ -104,8 +104,10 @@ def validate_survey(survey: Survey, min_points: int = 6) -> None:
         p.id
         for p in survey.points
         if not all(math.isfinite(c) for c in p.xyz_gcs)
-        or any(uv is not None and not all(math.isfinite(c) for c in uv)
-               for uv in (p.uv_left, p.uv_right))
+        or any(
+            uv is not None and not all(math.isfinite(c) for c in uv)
+            for uv in (p.uv_left, p.uv_right)
+        )
     ]
     if bad:
         raise InputError("NaN or infinite coordinates", bad)

@@ -49,8 +49,13 @@ class Reconstruction:
         for i in range(x0.size):
             e = np.zeros_like(x0)
             e[i] = h
-            cols.append((np.atleast_1d(fn((x0 + e).reshape(-1, 3)))
-                         - np.atleast_1d(fn((x0 - e).reshape(-1, 3)))) / (2 * h))
+            cols.append(
+                (
+                    np.atleast_1d(fn((x0 + e).reshape(-1, 3)))
+                    - np.atleast_1d(fn((x0 - e).reshape(-1, 3)))
+                )
+                / (2 * h)
+            )
         G = np.stack(cols, axis=1)
         return value, G @ self.cov @ G.T
 
@@ -79,7 +84,10 @@ def _residuals(cams: tuple[Camera, Camera], X: Array, uvs: tuple[Array, Array]) 
 
 
 def _structure_residuals(
-    cams: tuple[Camera, Camera], g: PointsFromParams, p: Array, uvs: tuple[Array, Array],
+    cams: tuple[Camera, Camera],
+    g: PointsFromParams,
+    p: Array,
+    uvs: tuple[Array, Array],
     w: Array,
 ) -> Array:
     return (_residuals(cams, g(p), uvs) * w[:, None]).ravel()
@@ -128,9 +136,7 @@ def _ray_angle(cams: tuple[Camera, Camera], X: Array) -> float:
     return float(np.arccos(min(1.0, max(-1.0, c))))
 
 
-def _calibration_jacobian(
-    cal: StereoCalibration, X: Array, w: Array
-) -> tuple[Array, Array]:
+def _calibration_jacobian(cal: StereoCalibration, X: Array, w: Array) -> tuple[Array, Array]:
     """(d weighted residuals / d theta (4K, P), Sigma_theta (P, P)) over both cameras."""
     blocks_J = []
     blocks_cov = []
@@ -167,8 +173,11 @@ def _block_diag(blocks: list[Array]) -> Array:
 
 def _check_points(cal: StereoCalibration, X: Array, names: list[str]) -> None:
     cams = (cal.left, cal.right)
-    behind = [n for n, z1, z2 in zip(names, depth_m(cal.left, X), depth_m(cal.right, X),
-                                     strict=True) if z1 <= 0 or z2 <= 0]
+    behind = [
+        n
+        for n, z1, z2 in zip(names, depth_m(cal.left, X), depth_m(cal.right, X), strict=True)
+        if z1 <= 0 or z2 <= 0
+    ]
     if behind:
         raise TriangulationError("points reconstruct behind a camera", behind)
     parallel = [n for n, Xi in zip(names, X, strict=True) if _ray_angle(cams, Xi) < _MIN_ANGLE_RAD]
@@ -188,8 +197,9 @@ def _parse_pixels(
     if len(Rt) != n:
         raise TriangulationError(f"{n} left pixels but {len(Rt)} right pixels")
     names = list(ids) if ids is not None else [str(i) for i in range(n)]
-    bad = [names[i] for i in range(n)
-           if not (np.all(np.isfinite(L[i])) and np.all(np.isfinite(Rt[i])))]
+    bad = [
+        names[i] for i in range(n) if not (np.all(np.isfinite(L[i])) and np.all(np.isfinite(Rt[i])))
+    ]
     if bad:
         raise TriangulationError("NaN or infinite pixel coordinates", bad)
     sig = np.array(np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n,)))
@@ -227,8 +237,9 @@ def triangulate(
             X0 = _linear_point(cams, (L[i], Rt[i]))
         except TriangulationError:
             raise TriangulationError("the two rays are parallel", [names[i]]) from None
-        X[i], _, _ = fit_structure(cams, _one_point, X0, (L[i : i + 1], Rt[i : i + 1]),
-                                   sig[i : i + 1])
+        X[i], _, _ = fit_structure(
+            cams, _one_point, X0, (L[i : i + 1], Rt[i : i + 1]), sig[i : i + 1]
+        )
     _check_points(cal, X, names)
     # Joint covariance: pixel parts are independent per point, calibration parts correlate.
     cov_pix = np.zeros((3 * n, 3 * n))
@@ -236,14 +247,18 @@ def triangulate(
     for i in range(n):
         uvs = (L[i : i + 1], Rt[i : i + 1])
         w = 1.0 / sig[i : i + 1]
-        J = _jacobian(lambda q, uvs=uvs, w=w: _structure_residuals(cams, _one_point, q, uvs, w),
-                      X[i])
+        J = _jacobian(
+            lambda q, uvs=uvs, w=w: _structure_residuals(cams, _one_point, q, uvs, w), X[i]
+        )
         JtJ_inv = np.linalg.inv(J.T @ J)
         cov_pix[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = JtJ_inv
         Jt, cov_theta = _calibration_jacobian(cal, X[i : i + 1], w)
         D_all.append(-JtJ_inv @ J.T @ Jt)
-    cov_cal = np.vstack(D_all) @ cov_theta @ np.vstack(D_all).T if cov_theta.size else (
-        np.zeros_like(cov_pix))
+    cov_cal = (
+        np.vstack(D_all) @ cov_theta @ np.vstack(D_all).T
+        if cov_theta.size
+        else (np.zeros_like(cov_pix))
+    )
     res = _residuals(cams, X, (L, Rt))
     return Reconstruction(X, cov_pix + cov_cal, cov_pix, cov_cal, res)
 
@@ -264,8 +279,9 @@ class VerticalLine:
     @property
     def X(self) -> Array:
         """The K points (K, 3)."""
-        return np.column_stack([np.full(self.z.size, self.xy[0]), np.full(self.z.size, self.xy[1]),
-                                self.z])
+        return np.column_stack(
+            [np.full(self.z.size, self.xy[0]), np.full(self.z.size, self.xy[1]), self.z]
+        )
 
     def height_between(self, i: int, j: int) -> tuple[float, float]:
         """(z_j - z_i, 1-sigma) in metres."""

@@ -55,8 +55,9 @@ def pole_markers(scene: Scene) -> list[tuple[str, str, Array]]:
     return out
 
 
-def _observe(cam: Camera, X: Array, size: tuple[int, int], rng: np.random.Generator,
-             sigma_px: float) -> tuple[float, float] | None:
+def _observe(
+    cam: Camera, X: Array, size: tuple[int, int], rng: np.random.Generator, sigma_px: float
+) -> tuple[float, float] | None:
     """A noisy click of X, or None when X is behind the camera or outside the image."""
     if depth_m(cam, X)[0] <= 0:
         return None
@@ -138,7 +139,9 @@ def board_corners_gcs(board: Checkerboard) -> tuple[Array, Array]:
     )
     # Board axes in GCS before rotation: x across (+x), y down (-z), normal toward the tower (-y).
     yaw, pitch = math.radians(board.yaw_deg), math.radians(board.pitch_deg)
-    Rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    Rz = np.array(
+        [[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]
+    )
     Rx = np.array(
         [[1, 0, 0], [0, math.cos(pitch), -math.sin(pitch)], [0, math.sin(pitch), math.cos(pitch)]]
     )
