@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from towerwatch.formats.survey_file import _matrix, _vector
+from towerwatch.formats.values import parse_matrix, parse_vector
 from towerwatch.geometry.calibration import CameraFit, RegulationStep, StereoCalibration
 from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.errors import InputError
@@ -66,13 +66,13 @@ def _camera_from_dict(d: Any, side: str) -> tuple[Camera, CameraFit | None]:
     for key in ("K", "dist", "R", "t"):
         if key not in d:
             raise InputError(f"calibration.{side}: missing {key!r}")
-    K = _matrix(d["K"], (3, 3), f"calibration.{side}.K")
+    K = parse_matrix(d["K"], (3, 3), f"calibration.{side}.K")
     dist_raw = d["dist"]
     if not isinstance(dist_raw, list) or not 4 <= len(dist_raw) <= 5:
         raise InputError(f"calibration.{side}.dist: expected 4 or 5 coefficients")
-    dist = np.asarray(_vector(dist_raw, len(dist_raw), f"calibration.{side}.dist"))
-    R = _matrix(d["R"], (3, 3), f"calibration.{side}.R")
-    t = np.asarray(_vector(d["t"], 3, f"calibration.{side}.t"))
+    dist = np.asarray(parse_vector(dist_raw, len(dist_raw), f"calibration.{side}.dist"))
+    R = parse_matrix(d["R"], (3, 3), f"calibration.{side}.R")
+    t = np.asarray(parse_vector(d["t"], 3, f"calibration.{side}.t"))
     try:
         cam = Camera(K, dist, R, t)
     except InputError as exc:
@@ -100,7 +100,7 @@ def calibration_from_dict(d: Any) -> StereoCalibration:
         raise InputError(
             f"calibration: format is {d.get('format')!r}, expected {CALIBRATION_FORMAT!r}"
         )
-    size = _vector(d.get("image_size"), 2, "calibration.image_size")
+    size = parse_vector(d.get("image_size"), 2, "calibration.image_size")
     assert size is not None
     left, fit_l = _camera_from_dict(d.get("left"), "left")
     right, fit_r = _camera_from_dict(d.get("right"), "right")

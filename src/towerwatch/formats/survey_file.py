@@ -2,50 +2,23 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
+from towerwatch.formats.values import parse_matrix, parse_vector
 from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.survey import Intrinsics, Survey, SurveyPoint
 
 SURVEY_FORMAT = "towerwatch.survey/1"
 
 
-def _vector(value: Any, n: int, where: str, allow_null: bool = False) -> tuple[float, ...] | None:
-    if value is None and allow_null:
-        return None
-    if not isinstance(value, list | tuple) or len(value) != n:
-        raise InputError(f"{where}: expected a list of {n} numbers, got {value!r}")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise InputError(f"{where}: {v!r} is not a number")
-        out.append(float(v))
-    if not all(math.isfinite(v) for v in out):
-        raise InputError(f"{where}: NaN or infinite value")
-    return tuple(out)
-
-
-def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: not a numeric matrix") from None
-    if arr.shape != shape:
-        raise InputError(f"{where}: expected shape {list(shape)}, got {list(arr.shape)}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{where}: NaN or infinite value")
-    return arr
-
-
 def intrinsics_from_dict(d: Any, where: str) -> Intrinsics:
     """Lab intrinsics {"K": 3x3, "dist": [5], optional "sigma_f_px", "sigma_c_px"}."""
     if not isinstance(d, dict) or "K" not in d:
         raise InputError(f"{where}: expected an object with K (and dist)")
-    K = _matrix(d["K"], (3, 3), f"{where}.K")
-    dist = np.asarray(_vector(d.get("dist", [0, 0, 0, 0, 0]), 5, f"{where}.dist"))
+    K = parse_matrix(d["K"], (3, 3), f"{where}.K")
+    dist = np.asarray(parse_vector(d.get("dist", [0, 0, 0, 0, 0]), 5, f"{where}.dist"))
     sf, sc = d.get("sigma_f_px"), d.get("sigma_c_px")
     return Intrinsics(K, dist, None if sf is None else float(sf), None if sc is None else float(sc))
 
@@ -57,7 +30,7 @@ def survey_from_dict(d: Any) -> Survey:
     fmt = d.get("format")
     if fmt != SURVEY_FORMAT:
         raise InputError(f"survey: format is {fmt!r}, expected {SURVEY_FORMAT!r}")
-    size = _vector(d.get("image_size"), 2, "survey.image_size")
+    size = parse_vector(d.get("image_size"), 2, "survey.image_size")
     assert size is not None
     if not all(float(s).is_integer() and s > 0 for s in size):
         raise InputError(f"survey.image_size must be two positive integers, got {list(size)}")
@@ -69,9 +42,9 @@ def survey_from_dict(d: Any) -> Survey:
         if not isinstance(p, dict) or not isinstance(p.get("id"), str) or not p["id"]:
             raise InputError(f"survey.points[{n}]: every point needs a string 'id'")
         pid = p["id"]
-        xyz = _vector(p.get("xyz"), 3, f"point {pid} xyz")
-        left = _vector(p.get("left"), 2, f"point {pid} left", allow_null=True)
-        right = _vector(p.get("right"), 2, f"point {pid} right", allow_null=True)
+        xyz = parse_vector(p.get("xyz"), 3, f"point {pid} xyz")
+        left = parse_vector(p.get("left"), 2, f"point {pid} left", allow_null=True)
+        right = parse_vector(p.get("right"), 2, f"point {pid} right", allow_null=True)
         pole = p.get("pole")
         if pole is not None and not isinstance(pole, str):
             raise InputError(f"point {pid}: 'pole' must be a string")

@@ -163,8 +163,9 @@ def rays_gcs(cam: Camera, uv: object) -> Array:
     """
     xn = normalized_from_pixels(cam, uv)
     d_cam = np.hstack([xn, np.ones((xn.shape[0], 1))])
-    d = d_cam @ cam.R  # R^T d for each row
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    d: Array = d_cam @ cam.R  # R^T d for each row
+    out: Array = d / np.linalg.norm(d, axis=1, keepdims=True)
+    return out
 
 
 def depth_m(cam: Camera, X_gcs: object) -> Array:

@@ -124,7 +124,12 @@ def _initial_camera(
         if not ok:
             raise DegenerateSurvey(f"{side} camera: PnP failed with the lab intrinsics", ids)
         R, _ = cv2.Rodrigues(rvec)
-        return Camera(lab.K, lab.dist, R, tvec.ravel())
+        return Camera(
+            lab.K,
+            lab.dist,
+            np.asarray(R, dtype=np.float64),
+            np.asarray(tvec, dtype=np.float64).ravel(),
+        )
     check_spread(ids, xyz, side)
     K, R, t = dlt_camera(xyz, uv)
     f = 0.5 * (K[0, 0] + K[1, 1])

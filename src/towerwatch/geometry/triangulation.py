@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from towerwatch.geometry.calibration import StereoCalibration, perturbed
 from towerwatch.geometry.camera import Camera, depth_m, normalized_from_pixels, project
 from towerwatch.geometry.errors import TriangulationError
+from towerwatch.geometry.survey import SIDES
 
 Array = NDArray[np.float64]
 
@@ -140,7 +141,7 @@ def _calibration_jacobian(cal: StereoCalibration, X: Array, w: Array) -> tuple[A
     """(d weighted residuals / d theta (4K, P), Sigma_theta (P, P)) over both cameras."""
     blocks_J = []
     blocks_cov = []
-    for k, side in enumerate(("left", "right")):
+    for k, side in enumerate(SIDES):
         fit = cal.fits.get(side)
         if fit is None or fit.covariance is None:
             continue
@@ -208,16 +209,22 @@ def _parse_pixels(
     return L, Rt, sig, names
 
 
-def _covariances(
+def _sensitivities(
     cal: StereoCalibration, g: PointsFromParams, p: Array, J: Array, w: Array
-) -> tuple[Array, Array]:
-    """(pixel-noise covariance, calibration covariance) of structure parameters p."""
-    JtJ_inv = np.linalg.inv(J.T @ J)
+) -> tuple[Array, Array, Array]:
+    """(pixel-noise covariance of p, dp/dtheta, Sigma_theta) at a structure solution p."""
+    JtJ_inv: Array = np.asarray(np.linalg.inv(J.T @ J), dtype=np.float64)
     Jt, cov_theta = _calibration_jacobian(cal, g(p), w)
+    D: Array = -JtJ_inv @ J.T @ Jt
+    return JtJ_inv, D, cov_theta
+
+
+def _calibration_part(D: Array, cov_theta: Array) -> Array:
+    """Covariance D Sigma_theta D^T, zero when the calibration carries no covariance."""
     if not cov_theta.size:
-        return JtJ_inv, np.zeros_like(JtJ_inv)
-    D = -JtJ_inv @ J.T @ Jt
-    return JtJ_inv, D @ cov_theta @ D.T
+        return np.zeros((D.shape[0], D.shape[0]))
+    out: Array = D @ cov_theta @ D.T
+    return out
 
 
 def triangulate(
@@ -232,33 +239,22 @@ def triangulate(
     cams = (cal.left, cal.right)
     n = len(L)
     X = np.zeros((n, 3))
+    cov_pix = np.zeros((3 * n, 3 * n))
+    D_rows, cov_theta = [], np.zeros((0, 0))
     for i in range(n):
+        uvs = (L[i : i + 1], Rt[i : i + 1])
         try:
             X0 = _linear_point(cams, (L[i], Rt[i]))
         except TriangulationError:
             raise TriangulationError("the two rays are parallel", [names[i]]) from None
-        X[i], _, _ = fit_structure(
-            cams, _one_point, X0, (L[i : i + 1], Rt[i : i + 1]), sig[i : i + 1]
+        X[i], J, w = fit_structure(cams, _one_point, X0, uvs, sig[i : i + 1])
+        # Pixel parts are independent per point; calibration parts correlate the points.
+        cov_pix[3 * i : 3 * i + 3, 3 * i : 3 * i + 3], D, cov_theta = _sensitivities(
+            cal, _one_point, X[i], J, w
         )
+        D_rows.append(D)
     _check_points(cal, X, names)
-    # Joint covariance: pixel parts are independent per point, calibration parts correlate.
-    cov_pix = np.zeros((3 * n, 3 * n))
-    D_all, cov_theta = [], np.zeros((0, 0))
-    for i in range(n):
-        uvs = (L[i : i + 1], Rt[i : i + 1])
-        w = 1.0 / sig[i : i + 1]
-        J = _jacobian(
-            lambda q, uvs=uvs, w=w: _structure_residuals(cams, _one_point, q, uvs, w), X[i]
-        )
-        JtJ_inv = np.linalg.inv(J.T @ J)
-        cov_pix[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = JtJ_inv
-        Jt, cov_theta = _calibration_jacobian(cal, X[i : i + 1], w)
-        D_all.append(-JtJ_inv @ J.T @ Jt)
-    cov_cal = (
-        np.vstack(D_all) @ cov_theta @ np.vstack(D_all).T
-        if cov_theta.size
-        else (np.zeros_like(cov_pix))
-    )
+    cov_cal = _calibration_part(np.vstack(D_rows), cov_theta)
     res = _residuals(cams, X, (L, Rt))
     return Reconstruction(X, cov_pix + cov_cal, cov_pix, cov_cal, res)
 
@@ -308,7 +304,7 @@ def triangulate_vertical(
     L, Rt, sig, names = _parse_pixels(uv_left, uv_right, sigma_px, ids)
     if len(L) < 2:
         raise TriangulationError("a vertical line needs at least two points", names)
-    free = triangulate(cal, L, Rt, sig, names)
+    free = triangulate(cal, L, Rt, list(sig), names)
     k = len(L)
 
     def g(p: Array) -> Array:
@@ -318,5 +314,6 @@ def triangulate_vertical(
     cams = (cal.left, cal.right)
     p, J, w = fit_structure(cams, g, p0, (L, Rt), sig)
     _check_points(cal, g(p), names)
-    cov_pix, cov_cal = _covariances(cal, g, p, J, w)
-    return VerticalLine(p[:2], p[2:], cov_pix + cov_cal, _residuals(cams, g(p), (L, Rt)))
+    cov_pix, D, cov_theta = _sensitivities(cal, g, p, J, w)
+    cov = cov_pix + _calibration_part(D, cov_theta)
+    return VerticalLine(p[:2], p[2:], cov, _residuals(cams, g(p), (L, Rt)))

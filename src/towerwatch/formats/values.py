@@ -1,0 +1,41 @@
+"""Parsing of numbers in contract files, with errors that name the field."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from towerwatch.geometry.errors import InputError
+
+
+def parse_vector(
+    value: Any, n: int, where: str, allow_null: bool = False
+) -> tuple[float, ...] | None:
+    """A list of n finite numbers (or None where allowed); InputError names `where`."""
+    if value is None and allow_null:
+        return None
+    if not isinstance(value, list | tuple) or len(value) != n:
+        raise InputError(f"{where}: expected a list of {n} numbers, got {value!r}")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise InputError(f"{where}: {v!r} is not a number")
+        out.append(float(v))
+    if not all(math.isfinite(v) for v in out):
+        raise InputError(f"{where}: NaN or infinite value")
+    return tuple(out)
+
+
+def parse_matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
+    """A finite numeric matrix of the given shape; InputError names `where`."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: not a numeric matrix") from None
+    if arr.shape != shape:
+        raise InputError(f"{where}: expected shape {list(shape)}, got {list(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{where}: NaN or infinite value")
+    return arr
