@@ -16,7 +16,7 @@ from typing import Any
 
 from towerwatch.geometry.errors import InputError
 
-COMMANDS = ("calibrate", "locate")
+COMMANDS = ("calibrate", "locate", "checkerboard", "reproduce")
 
 
 class _Parser(argparse.ArgumentParser):

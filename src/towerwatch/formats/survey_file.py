@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from towerwatch.formats.values import parse_matrix, parse_vector
+from towerwatch.formats.values import parse_matrix, parse_positive, parse_vector
 from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.survey import Intrinsics, Survey, SurveyPoint
 
@@ -20,7 +20,12 @@ def intrinsics_from_dict(d: Any, where: str) -> Intrinsics:
     K = parse_matrix(d["K"], (3, 3), f"{where}.K")
     dist = np.asarray(parse_vector(d.get("dist", [0, 0, 0, 0, 0]), 5, f"{where}.dist"))
     sf, sc = d.get("sigma_f_px"), d.get("sigma_c_px")
-    return Intrinsics(K, dist, None if sf is None else float(sf), None if sc is None else float(sc))
+    return Intrinsics(
+        K,
+        dist,
+        None if sf is None else parse_positive(sf, f"{where}.sigma_f_px"),
+        None if sc is None else parse_positive(sc, f"{where}.sigma_c_px"),
+    )
 
 
 def survey_from_dict(d: Any) -> Survey:
@@ -77,6 +82,12 @@ def survey_to_dict(survey: Survey) -> dict[str, Any]:
     }
     if survey.intrinsics:
         out["intrinsics"] = {
-            s: {"K": i.K.tolist(), "dist": i.dist.tolist()} for s, i in survey.intrinsics.items()
+            s: {
+                "K": i.K.tolist(),
+                "dist": i.dist.tolist(),
+                **({"sigma_f_px": i.sigma_f_px} if i.sigma_f_px is not None else {}),
+                **({"sigma_c_px": i.sigma_c_px} if i.sigma_c_px is not None else {}),
+            }
+            for s, i in survey.intrinsics.items()
         }
     return out

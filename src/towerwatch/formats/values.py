@@ -17,12 +17,15 @@ def parse_vector(
     if value is None and allow_null:
         return None
     if not isinstance(value, list | tuple) or len(value) != n:
-        raise InputError(f"{where}: expected a list of {n} numbers, got {value!r}")
+        raise InputError(f"{where}: expected a list of {n} numbers, got {repr(value)[:60]}")
     out = []
     for v in value:
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise InputError(f"{where}: {v!r} is not a number")
-        out.append(float(v))
+        try:
+            out.append(float(v))
+        except OverflowError:
+            raise InputError(f"{where}: {v} is too large") from None
     if not all(math.isfinite(v) for v in out):
         raise InputError(f"{where}: NaN or infinite value")
     return tuple(out)
@@ -32,10 +35,23 @@ def parse_matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
     """A finite numeric matrix of the given shape; InputError names `where`."""
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(f"{where}: not a numeric matrix") from None
     if arr.shape != shape:
         raise InputError(f"{where}: expected shape {list(shape)}, got {list(arr.shape)}")
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{where}: NaN or infinite value")
     return arr
+
+
+def parse_positive(value: Any, where: str) -> float:
+    """A finite positive number; InputError names `where`."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(f"{where}: {repr(value)[:60]} is not a number")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise InputError(f"{where}: {value} is too large") from None
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{where}: must be a positive number, got {v}")
+    return v

@@ -54,6 +54,8 @@ class Camera:
             raise InputError("camera rotation R is not a proper rotation matrix")
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
             raise InputError("camera focal length must be positive")
+        if self.K[1, 0] != 0 or not np.allclose(self.K[2], [0.0, 0.0, 1.0]):
+            raise InputError("camera matrix K must be upper triangular with last row [0, 0, 1]")
 
     @property
     def focal_px(self) -> float:

@@ -33,7 +33,7 @@ def scale_matrix(k: float) -> Array:
 
 
 def scaled_right_survey(survey: Survey, k: float) -> Survey:
-    """The survey with its right-image pixels scaled by k (image size scaled too)."""
+    """The survey with its right image resized by k: pixels, lab K and `right_scale`."""
     S = scale_matrix(k)
     pts = []
     for p in survey.points:
@@ -42,7 +42,15 @@ def scaled_right_survey(survey: Survey, k: float) -> Survey:
             q = S @ np.array([uv[0], uv[1], 1.0])
             uv = (float(q[0]), float(q[1]))
         pts.append(replace(p, uv_right=uv))
-    return replace(survey, points=tuple(pts))
+    intrinsics = survey.intrinsics
+    if intrinsics and "right" in intrinsics:
+        lab = intrinsics["right"]
+        sig_f = None if lab.sigma_f_px is None else lab.sigma_f_px * k
+        sig_c = None if lab.sigma_c_px is None else lab.sigma_c_px * k
+        intrinsics = {**intrinsics, "right": replace(lab, K=S @ lab.K, sigma_f_px=sig_f,
+                                                      sigma_c_px=sig_c)}
+    return replace(survey, points=tuple(pts), intrinsics=intrinsics,
+                   right_scale=survey.right_scale * k)
 
 
 def camera_in_unscaled_pixels(cam: Camera, k: float) -> Camera:

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
+from scipy import stats
 from scipy.optimize import least_squares
 
 from towerwatch.geometry.calibration import (
@@ -33,16 +34,19 @@ Array = NDArray[np.float64]
 _MIN_POINTS = 6
 
 
-def outlier_limit_sigma(n_points: int, false_alarm: float = 0.01) -> float:
-    """Residual-norm limit in per-axis sigmas so that n Gaussian points flag one by `false_alarm`.
+def outlier_limit_sigma(n_points: int, n_residuals: int, false_alarm: float = 0.01) -> float:
+    """Residual-norm limit, in robust sigmas, that flags a clean survey with prob. `false_alarm`.
 
-    A 2-D Gaussian residual norm exceeds k sigma with probability exp(-k^2 / 2); splitting the
-    false-alarm budget over the n points (Bonferroni) gives k = sqrt(-2 ln(false_alarm / n)).
+    The budget is split over the n points (Bonferroni). The noise is estimated from the
+    residuals by the MAD (about 37 % efficient), so |r|^2 / (2 sigma^2) is taken as
+    F(2, 0.37 * n_residuals) rather than chi-square: the limit widens for small surveys.
 
-    >>> round(outlier_limit_sigma(100), 2)
-    4.29
+    >>> round(outlier_limit_sigma(200, 400), 2)
+    4.6
     """
-    return float(np.sqrt(-2.0 * np.log(false_alarm / max(n_points, 1))))
+    dof = max(0.37 * n_residuals, 2.0)
+    q = 1.0 - false_alarm / max(n_points, 1)
+    return float(np.sqrt(2.0 * stats.f.ppf(q, 2, dof)))
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,7 @@ class ResectionOptions:
     distortion_terms: int = 0  # 0: hold distortion fixed; 1: estimate k1; 2: k1 and k2
     intrinsics_mode: Literal["prior", "fixed"] = "prior"
     outlier_false_alarm: float = 0.01  # chance that a clean survey names any outlier
+    max_outlier_fraction: float = 0.2  # more disagreeing markers than this: refuse the survey
     outlier_floor_px: float = 1.0
     max_outlier_rounds: int = 3
     max_relative_sigma_f: float = 0.05
@@ -106,7 +111,10 @@ def dlt_camera(xyz: Array, uv: Array) -> tuple[Array, Array, Array]:
         P = -P
     M = P[:, :3]
     if np.linalg.det(M) < 0:
-        raise DegenerateSurvey("the DLT gives a mirrored camera: the survey is inconsistent")
+        raise DegenerateSurvey(
+            "the DLT gives a mirrored camera: markers behind the camera, or too close to one "
+            "plane to fix the camera"
+        )
     K, R = scipy.linalg.rq(M)
     D = np.diag(np.sign(np.diag(K)))
     K, R = K @ D, D @ R
@@ -131,7 +139,10 @@ def _initial_camera(
             np.asarray(tvec, dtype=np.float64).ravel(),
         )
     check_spread(ids, xyz, side)
-    K, R, t = dlt_camera(xyz, uv)
+    try:
+        K, R, t = dlt_camera(xyz, uv)
+    except DegenerateSurvey as exc:
+        raise DegenerateSurvey(f"{side} camera: {exc}", ids) from None
     f = 0.5 * (K[0, 0] + K[1, 1])
     if not np.isfinite(f) or f <= 0:
         raise DegenerateSurvey(f"{side} camera: the DLT gives no usable focal length", ids)
@@ -276,10 +287,10 @@ def _fit_block(block: _Block, options: ResectionOptions) -> CameraFit:
     return fit
 
 
-def _check_in_front(block: _Block) -> None:
-    behind = [
-        pid for pid, z in zip(block.ids, depth_m(block.cam0, block.xyz), strict=True) if z <= 0
-    ]
+def _check_in_front(block: _Block, survey: Survey) -> None:
+    """Every marker the camera is said to see, outliers included, must lie in front of it."""
+    ids, xyz, _ = survey.arrays(block.side)
+    behind = [pid for pid, z in zip(ids, depth_m(block.cam0, xyz), strict=True) if z <= 0]
     if behind:
         raise InputError(f"points behind the {block.side} camera", behind)
 
@@ -293,6 +304,12 @@ def calibrate_resection(
         validate_survey(survey, _MIN_POINTS)
     dropped: dict[Side, set[str]] = {s: set() for s in SIDES}
     blocks = [_make_block(survey, s, options, dropped[s]) for s in SIDES]
+    # The false-alarm budget covers the whole survey, both cameras.
+    n_points = sum(len(b.ids) for b in blocks)
+    k_sigma = {
+        b.side: outlier_limit_sigma(n_points, 2 * len(b.ids), options.outlier_false_alarm)
+        for b in blocks
+    }
     for _ in range(options.max_outlier_rounds):
         deltas = _solve(blocks, options, robust=True)
         new = False
@@ -300,20 +317,27 @@ def calibrate_resection(
             cam = perturbed(b.cam0, b.names, d)
             norms = np.linalg.norm(project(cam, b.xyz) - b.uv, axis=1)
             sigma_rob = 1.4826 * float(np.median(np.abs(project(cam, b.xyz) - b.uv)))
-            k_sigma = outlier_limit_sigma(len(b.ids), options.outlier_false_alarm)
-            limit = max(k_sigma * sigma_rob, options.outlier_floor_px)
+            limit = max(k_sigma[b.side] * sigma_rob, options.outlier_floor_px)
             bad = {pid for pid, e in zip(b.ids, norms, strict=True) if e > limit}
             if bad - dropped[b.side]:
                 dropped[b.side] |= bad
                 new = True
         if not new:
             break
+        for side in SIDES:
+            n_seen = len(survey.seen(side))
+            if len(dropped[side]) > options.max_outlier_fraction * n_seen:
+                raise DegenerateSurvey(
+                    f"{side} camera: {len(dropped[side])} of {n_seen} markers disagree with "
+                    "any one camera model; the survey is inconsistent (wrong ids or xyz?)",
+                    dropped[side],
+                )
         blocks = [_make_block(survey, s, options, dropped[s]) for s in SIDES]
     deltas = _solve(blocks, options, robust=False)
     fits: dict[str, CameraFit] = {}
     for b, d in zip(blocks, deltas, strict=True):
         b.cam0 = perturbed(b.cam0, b.names, d)
-        _check_in_front(b)
+        _check_in_front(b, survey)
         fits[b.side] = _fit_block(b, options)
     outliers = tuple(sorted(dropped["left"] | dropped["right"]))
     return StereoCalibration(

@@ -53,6 +53,14 @@ class Survey:
     image_size: tuple[int, int]
     points: tuple[SurveyPoint, ...]
     intrinsics: dict[str, Intrinsics] | None = None
+    right_scale: float = 1.0  # right pixels are in an image resized by this (regulation)
+
+    def image_size_of(self, side: Side) -> tuple[int, int]:
+        """Image size (width, height) in the pixels of `side` (the right one may be resized)."""
+        if side == "left" or self.right_scale == 1.0:
+            return self.image_size
+        w, h = self.image_size
+        return round(w * self.right_scale), round(h * self.right_scale)
 
     def seen(self, side: Side) -> list[SurveyPoint]:
         """Markers that have a pixel in the image of `side`."""
@@ -113,10 +121,13 @@ def validate_survey(survey: Survey, min_points: int = 6) -> None:
         raise InputError("NaN or infinite coordinates", bad)
     outside = [
         f"{p.id}:{side}"
-        for p in survey.points
         for side in SIDES
+        for p in survey.points
         if (uv := p.uv(side)) is not None
-        and not (-0.5 <= uv[0] <= w - 0.5 and -0.5 <= uv[1] <= h - 0.5)
+        and not (
+            -0.5 <= uv[0] <= survey.image_size_of(side)[0] - 0.5
+            and -0.5 <= uv[1] <= survey.image_size_of(side)[1] - 0.5
+        )
     ]
     if outside:
         raise InputError(f"pixels outside the {w}x{h} image", outside)

@@ -192,8 +192,12 @@ def _parse_pixels(
     sigma_px: float | Sequence[float],
     ids: Sequence[str] | None,
 ) -> tuple[Array, Array, Array, list[str]]:
-    L = np.asarray(uv_left, dtype=np.float64).reshape(-1, 2)
-    Rt = np.asarray(uv_right, dtype=np.float64).reshape(-1, 2)
+    L = np.atleast_2d(np.asarray(uv_left, dtype=np.float64))
+    Rt = np.atleast_2d(np.asarray(uv_right, dtype=np.float64))
+    if L.ndim != 2 or L.shape[1] != 2 or Rt.ndim != 2 or Rt.shape[1] != 2:
+        raise TriangulationError(
+            f"pixels must be (N, 2) arrays, got {list(L.shape)} and {list(Rt.shape)}"
+        )
     n = len(L)
     if len(Rt) != n:
         raise TriangulationError(f"{n} left pixels but {len(Rt)} right pixels")
@@ -227,6 +231,32 @@ def _calibration_part(D: Array, cov_theta: Array) -> Array:
     return out
 
 
+def _refine_points(
+    cams: tuple[Camera, Camera], X: Array, uvs: tuple[Array, Array], iterations: int = 15
+) -> tuple[Array, Array]:
+    """Gauss-Newton on N independent points at once: (X (N, 3), Jacobians (N, 4, 3) in px/m)."""
+    h = 1e-5
+
+    def jac(Xc: Array) -> Array:
+        cols = []
+        for i in range(3):
+            e = np.zeros(3)
+            e[i] = h
+            cols.append((_residuals(cams, Xc + e, uvs) - _residuals(cams, Xc - e, uvs)) / (2 * h))
+        return np.stack(cols, axis=2)
+
+    for _ in range(iterations):
+        J = jac(X)
+        r = _residuals(cams, X, uvs)
+        JtJ = np.einsum("nki,nkj->nij", J, J)
+        Jtr = np.einsum("nki,nk->ni", J, r)
+        step = -np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        X = X + step
+        if np.max(np.linalg.norm(step, axis=1)) < 1e-9:
+            break
+    return X, jac(X)
+
+
 def triangulate(
     cal: StereoCalibration,
     uv_left: Sequence[Sequence[float]] | Array,
@@ -238,23 +268,27 @@ def triangulate(
     L, Rt, sig, names = _parse_pixels(uv_left, uv_right, sigma_px, ids)
     cams = (cal.left, cal.right)
     n = len(L)
-    X = np.zeros((n, 3))
-    cov_pix = np.zeros((3 * n, 3 * n))
-    D_rows, cov_theta = [], np.zeros((0, 0))
+    X0 = np.zeros((n, 3))
     for i in range(n):
-        uvs = (L[i : i + 1], Rt[i : i + 1])
         try:
-            X0 = _linear_point(cams, (L[i], Rt[i]))
+            X0[i] = _linear_point(cams, (L[i], Rt[i]))
         except TriangulationError:
             raise TriangulationError("the two rays are parallel", [names[i]]) from None
-        X[i], J, w = fit_structure(cams, _one_point, X0, uvs, sig[i : i + 1])
-        # Pixel parts are independent per point; calibration parts correlate the points.
-        cov_pix[3 * i : 3 * i + 3, 3 * i : 3 * i + 3], D, cov_theta = _sensitivities(
-            cal, _one_point, X[i], J, w
-        )
-        D_rows.append(D)
+    X, J = _refine_points(cams, X0, (L, Rt))
     _check_points(cal, X, names)
-    cov_cal = _calibration_part(np.vstack(D_rows), cov_theta)
+    # Pixel parts are independent per point; the calibration part correlates the points.
+    Jw = J / sig[:, None, None]
+    JtJ_inv = np.linalg.inv(np.einsum("nki,nkj->nij", Jw, Jw))  # (N, 3, 3)
+    cov_pix = np.zeros((3 * n, 3 * n))
+    for i in range(n):
+        cov_pix[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = JtJ_inv[i]
+    Jt, cov_theta = _calibration_jacobian(cal, X, 1.0 / sig)  # (4N, P), rows point-major
+    if cov_theta.size:
+        Jt3 = Jt.reshape(n, 4, -1)
+        D = -np.einsum("nij,nkj,nkp->nip", JtJ_inv, Jw, Jt3).reshape(3 * n, -1)
+        cov_cal = _calibration_part(D, cov_theta)
+    else:
+        cov_cal = np.zeros_like(cov_pix)
     res = _residuals(cams, X, (L, Rt))
     return Reconstruction(X, cov_pix + cov_cal, cov_pix, cov_cal, res)
 

@@ -28,8 +28,8 @@ from towerwatch.geometry.triangulation import triangulate, triangulate_vertical
 from towerwatch.reproduce import paper
 from towerwatch.sim.observe import (
     board_corners_gcs,
-    obstacle_end_points,
     observe_points,
+    obstacle_end_points,
     simulate_survey,
     true_cameras,
 )
@@ -303,48 +303,59 @@ def partial_study(
 ) -> dict[str, Any]:
     """Fig. 12-13 and Eq. 9: obstacle-height error over random pole subsets.
 
-    `planes` follows the paper (two-point height, planes + regulation); `resection` uses random
-    subsets of 3..25 poles and the one-point height in GCS.
+    `planes` follows the paper (planes + regulation, two-point height, 3-6 planes of 2-4
+    poles); `resection` draws random subsets of 3..25 poles and uses the one-point height in
+    GCS. Each calibration is scored twice: with the clicked obstacle points (the paper's
+    figure) and with exact pixels (the error the calibration alone causes).
     """
     rng = rng_for(seed, _PARTIAL + (0 if calibrate == "planes" else 100))
+    exact = click_obstacles(scene, rng, 0.0)
+    exact = ObstacleClicks(exact.names, exact.foot_left, exact.foot_right, exact.top_left,
+                           exact.top_right, clicks.sigma_px)
     poles_xy = {p.pole: p.xyz_gcs[:2] for p in survey.points if p.pole is not None}
     all_xy = np.array(list(poles_xy.values()))
     if calibrate == "planes":
         subsets = _sample_plane_subsets(survey, rng, draws)
-        run: Callable[[Survey], Array] = lambda s: two_point_heights(_planes_regulated(s), clicks)
+        fit_cal: Callable[[Survey], StereoCalibration] = _planes_regulated
+        measure: Callable[[StereoCalibration, ObstacleClicks], Array] = two_point_heights
     else:
         names = sorted(poles_xy)
-        subsets = []
-        for n in (3, 4, 5, 6, 8, 10, 12, 16, 20, 25):
-            for _ in range(draws):
-                subsets.append((n, set(rng.choice(names, size=n, replace=False).tolist())))
-        run = lambda s: one_point_heights(calibrate_resection(s), clicks)[0]  # noqa: E731
+        subsets = [(n, set(rng.choice(names, size=n, replace=False).tolist()))
+                   for n in (3, 4, 5, 6, 8, 10, 12, 16, 20, 25) for _ in range(draws)]
+        fit_cal = calibrate_resection
+
+        def measure(cal: StereoCalibration, c: ObstacleClicks) -> Array:
+            return one_point_heights(cal, c)[0]
+
+    truth = paper.OBSTACLE_HEIGHT_M
     rows = []
     for n, poles in subsets:
         sub = survey.subset({p.id for p in survey.points if p.pole in poles})
         ratio = area_ratio_percent(np.array([poles_xy[p] for p in poles]), all_xy)
         try:
-            err = float(np.mean(np.abs(run(sub) - paper.OBSTACLE_HEIGHT_M)))
+            cal = fit_cal(sub)
+            err = float(np.mean(np.abs(measure(cal, clicks) - truth)))
+            err_cal = float(np.mean(np.abs(measure(cal, exact) - truth)))
             reason = ""
         except GeometryError as exc:
-            err, reason = float("nan"), str(exc).split(" (ids")[0]
+            err, err_cal, reason = float("nan"), float("nan"), str(exc).split(" (ids")[0]
         rows.append({"n_poles": n, "poles": sorted(poles), "area_percent": ratio,
-                     "error_m": err, "refused": reason})
-    keep = keep_best([r["error_m"] for r in rows], [r["n_poles"] for r in rows])
-    kept = [r for r, k in zip(rows, keep, strict=True) if k and np.isfinite(r["error_m"])]
-    fit = fit_exponential([r["area_percent"] for r in kept], [r["error_m"] for r in kept])
-    by_n: dict[int, list[float]] = {}
-    for r in kept:
-        by_n.setdefault(r["n_poles"], []).append(r["error_m"])
-    return {
-        "method": calibrate,
-        "samples": rows,
-        "kept": int(len(kept)),
-        "refused": int(sum(1 for r in rows if r["refused"])),
-        "mean_error_by_poles_m": {str(k): float(np.mean(v)) for k, v in sorted(by_n.items())},
-        "fit": {"a_m": fit.a, "b_per_percent": fit.b, "a_ci_m": list(fit.a_ci),
-                "b_ci": list(fit.b_ci), "n": fit.n, "rms_m": fit.rms},
-    }
+                     "error_m": err, "calibration_error_m": err_cal, "refused": reason})
+    out: dict[str, Any] = {"method": calibrate, "samples": rows,
+                           "refused": int(sum(1 for r in rows if r["refused"]))}
+    for key, tag in (("error_m", ""), ("calibration_error_m", "calibration_")):
+        keep = keep_best([r[key] for r in rows], [r["n_poles"] for r in rows])
+        kept = [r for r, k in zip(rows, keep, strict=True) if k and np.isfinite(r[key])]
+        fit = fit_exponential([r["area_percent"] for r in kept], [r[key] for r in kept])
+        by_n: dict[int, list[float]] = {}
+        for r in kept:
+            by_n.setdefault(r["n_poles"], []).append(r[key])
+        out[f"{tag}kept"] = len(kept)
+        out[f"{tag}mean_error_by_poles_m"] = {str(k): float(np.mean(v))
+                                              for k, v in sorted(by_n.items())}
+        out[f"{tag}fit"] = {"a_m": fit.a, "b_per_percent": fit.b, "a_ci_m": list(fit.a_ci),
+                            "b_ci": list(fit.b_ci), "n": fit.n, "rms_m": fit.rms}
+    return out
 
 
 def target_statistics(scene: Scene, seeds: range, sigma_px: float = 0.5) -> dict[str, Any]:

@@ -63,9 +63,10 @@ def regulation_trace(cals: dict[str, StereoCalibration], path: Path) -> None:
         it = [s.iteration for s in cal.regulation]
         axes[0].plot(it, [s.fl_px for s in cal.regulation], "o-", label=f"{name}: fl")
         axes[0].plot(it, [s.fr_px for s in cal.regulation], "s--", label=f"{name}: fr (k-scaled)")
-        axes[1].plot(it, [abs(s.epsilon_px) for s in cal.regulation], "o-", label=f"{name}: |fl-fr|")
-        ax2 = axes[1]
-        ax2.plot(it, [(s.k - 1) * 1e4 for s in cal.regulation], "x:", label=f"{name}: (k-1) x 1e4")
+        eps = [abs(s.epsilon_px) for s in cal.regulation]
+        axes[1].plot(it, eps, "o-", label=f"{name}: |fl-fr| px")
+        dk = [(s.k - 1) * 1e4 for s in cal.regulation]
+        axes[1].plot(it, dk, "x:", label=f"{name}: (k-1) x 1e4")
     axes[0].set_xlabel("calibration i")
     axes[0].set_ylabel("focal length (px)")
     axes[0].legend(fontsize=8)
@@ -92,37 +93,44 @@ def table3_heights(methods: dict[str, dict[str, Any]], path: Path) -> None:
     _save(fig, path)
 
 
+_PARTIAL_KINDS = (("", "clicked points", "-"), ("calibration_", "calibration only", ":"))
+
+
 def partial_by_poles(studies: dict[str, dict[str, Any]], path: Path) -> None:
     """Fig. 12 analogue: mean obstacle-height error against the number of poles."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6.5, 4))
     for name, st in studies.items():
-        d = st["mean_error_by_poles_m"]
-        ax.plot([int(k) for k in d], list(d.values()), "o-", label=name)
+        for tag, label, style in _PARTIAL_KINDS:
+            d = st[f"{tag}mean_error_by_poles_m"]
+            ax.plot([int(k) for k in d], list(d.values()), "o" + style, label=f"{name}, {label}")
     ax.set_xlabel("number of poles used")
     ax.set_ylabel("mean |height error| (m), worst 10 % removed")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
     ax.set_title("Partial calibration: error vs pole count (Fig. 12)")
     _save(fig, path)
 
 
 def partial_by_area(studies: dict[str, dict[str, Any]], path: Path) -> None:
-    """Fig. 13 analogue: error against distribution-area ratio with the exponential fit."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+    """Fig. 13 analogue: error against distribution-area ratio with the exponential fits."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
     x = np.linspace(0, 100, 200)
     for name, st in studies.items():
-        rows = [r for r in st["samples"] if np.isfinite(r["error_m"])]
-        ax.scatter([r["area_percent"] for r in rows], [r["error_m"] for r in rows], s=8,
-                   alpha=0.5, label=f"{name} samples")
-        f = st["fit"]
-        fit = ExponentialFit(f["a_m"], f["b_per_percent"], tuple(f["a_ci_m"]), tuple(f["b_ci"]),
-                             f["n"], f["rms_m"])
-        ax.plot(x, fit(x), label=f"{name}: E = {fit.a:.3g} exp(-{fit.b:.3g} x)")
+        for tag, label, style in _PARTIAL_KINDS:
+            key = f"{tag}error_m"
+            rows = [r for r in st["samples"] if np.isfinite(r[key])]
+            pts = ax.scatter([r["area_percent"] for r in rows], [r[key] for r in rows], s=8,
+                             alpha=0.4, marker="o" if not tag else "x")
+            f = st[f"{tag}fit"]
+            fit = ExponentialFit(f["a_m"], f["b_per_percent"], tuple(f["a_ci_m"]),
+                                 tuple(f["b_ci"]), f["n"], f["rms_m"])
+            ax.plot(x, fit(x), style, color=pts.get_facecolor()[0][:3],
+                    label=f"{name}, {label}: {fit.a:.3g} exp(-{fit.b:.3g} x)")
     ax.set_xlabel("distribution-area ratio x (%)")
     ax.set_ylabel("mean |height error| (m)")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     ax.set_title("Partial calibration: error vs area (Fig. 13, Eq. 9)")
     _save(fig, path)

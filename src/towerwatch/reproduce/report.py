@@ -13,8 +13,7 @@ import numpy as np
 from towerwatch.fileio import write_atomic
 from towerwatch.geometry.gcs_align import alignment_error
 from towerwatch.reproduce import experiments as ex
-from towerwatch.reproduce import figures
-from towerwatch.reproduce import paper
+from towerwatch.reproduce import figures, paper
 from towerwatch.sim.scene import Scene
 
 TARGET_SEEDS = 30
@@ -280,20 +279,21 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         "## Fig. 12-13 and Eq. 9: partial calibration",
         "",
-        "| study | samples | refused as untrustworthy | fit E = a exp(-b x) | a 95 % CI | "
-        "b 95 % CI |",
-        "|---|---|---|---|---|---|",
+        "| study | error of | samples | refused as untrustworthy | fit E = a exp(-b x) | "
+        "a 95 % CI | b 95 % CI |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, st in r["partial"].items():
-        f = st["fit"]
-        L.append(
-            f"| {name} | {len(st['samples'])} | {st['refused']} | "
-            f"E = {f['a_m']:.3g} exp(-{f['b_per_percent']:.3g} x) m | "
-            f"[{f['a_ci_m'][0]:.3g}, {f['a_ci_m'][1]:.3g}] | "
-            f"[{f['b_ci'][0]:.3g}, {f['b_ci'][1]:.3g}] |"
-        )
+        for tag, label in (("", "clicked points"), ("calibration_", "calibration only")):
+            f = st[f"{tag}fit"]
+            L.append(
+                f"| {name} | {label} | {len(st['samples'])} | {st['refused']} | "
+                f"E = {f['a_m']:.3g} exp(-{f['b_per_percent']:.3g} x) m | "
+                f"[{f['a_ci_m'][0]:.3g}, {f['a_ci_m'][1]:.3g}] | "
+                f"[{f['b_ci'][0]:.3g}, {f['b_ci'][1]:.3g}] |"
+            )
     L += [
-        f"| paper | 120 | | E = {paper.EQ9['a']} exp(-{paper.EQ9['b']} x) | | |",
+        f"| paper | clicked points | 120 | | E = {paper.EQ9['a']} exp(-{paper.EQ9['b']} x) | | |",
         "",
         "x is the distribution-area ratio in percent (hull of the chosen pole feet over the "
         "400 m^2 hull of all 25). The paper's planes study draws 3-6 of its planes and 2-4 "
@@ -304,20 +304,20 @@ def render_markdown(r: dict[str, Any]) -> str:
         "degenerate pole layouts) count as the worst samples; the paper kept them and removed "
         "'singular solutions' only by the 10 % rule.",
         "",
-        "| poles | " + " | ".join(r["partial"]["planes (paper)"]["mean_error_by_poles_m"])
-        + " |",
-        "|---|" + "---|" * len(r["partial"]["planes (paper)"]["mean_error_by_poles_m"]),
-        "| planes mean error m | "
-        + " | ".join(f"{v:.3f}" for v in r["partial"]["planes (paper)"]["mean_error_by_poles_m"]
-                     .values()) + " |",
-        "",
-        "| poles | " + " | ".join(r["partial"]["resection (ours)"]["mean_error_by_poles_m"])
-        + " |",
-        "|---|" + "---|" * len(r["partial"]["resection (ours)"]["mean_error_by_poles_m"]),
-        "| resection mean error m | "
-        + " | ".join(f"{v:.3f}" for v in r["partial"]["resection (ours)"]
-                     ["mean_error_by_poles_m"].values()) + " |",
-        "",
+    ]
+    for name, st in r["partial"].items():
+        by_n = st["mean_error_by_poles_m"]
+        by_n_cal = st["calibration_mean_error_by_poles_m"]
+        L += [
+            f"| {name}: poles | " + " | ".join(by_n) + " |",
+            "|---|" + "---|" * len(by_n),
+            "| mean error, clicked points, m | " + " | ".join(f"{v:.3f}" for v in by_n.values())
+            + " |",
+            "| mean error, calibration only, m | "
+            + " | ".join(f"{by_n_cal.get(k, float('nan')):.3f}" for k in by_n) + " |",
+            "",
+        ]
+    L += [
         "![by poles](fig12_partial_poles.png) ![by area](fig13_partial_area.png)",
         "",
         f"## Targets (default method, medians over {tg['seeds']} seeds)",
