@@ -44,8 +44,10 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-            f"numpy {np.__version__}, OpenCV {cv2.__version__}")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"numpy {np.__version__}, OpenCV {cv2.__version__}"
+    )
 
 
 def main() -> None:
@@ -62,29 +64,37 @@ def main() -> None:
     K0 = np.array([[5000.0, 0, 960], [0, 5000.0, 540], [0, 0, 1]])
     obj = [xyz.astype(np.float32).reshape(-1, 1, 3)]
     img = [uv.astype(np.float32).reshape(-1, 1, 2)]
-    flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
-             | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3)
-    t_cv = _timed(lambda: cv2.calibrateCamera(obj, img, survey.image_size, K0.copy(), None,
-                                               flags=flags), args.repeats)
+    flags = (
+        cv2.CALIB_USE_INTRINSIC_GUESS
+        | cv2.CALIB_FIX_ASPECT_RATIO
+        | cv2.CALIB_ZERO_TANGENT_DIST
+        | cv2.CALIB_FIX_K1
+        | cv2.CALIB_FIX_K2
+        | cv2.CALIB_FIX_K3
+    )
+    t_cv = _timed(
+        lambda: cv2.calibrateCamera(obj, img, survey.image_size, K0.copy(), None, flags=flags),
+        args.repeats,
+    )
     m, p90 = acc["median"], acc["p90"]
     text = f"""# Benchmarks
 
 Machine: {machine()}.
 Command: `.venv/bin/python benchmarks/run_geometry.py --seeds {args.seeds}`.
 
-## Measurement accuracy (paper scene, resection, {acc['seeds']} seeds; median and 90th percentile)
+## Measurement accuracy (paper scene, resection, {acc["seeds"]} seeds; median and 90th percentile)
 
 Each seed draws a new 100-marker survey with 0.5 px click noise and new obstacle clicks.
 
 | figure | median | p90 | target |
 |---|---|---|---|
-| one-point height, 0.5 px: mean abs. rel. error | {m['one_point_05']:.2f} % | {p90['one_point_05']:.2f} % | <= 3.5 % |
-| two-point vertical difference, 0.5 px | {m['two_point_05']:.2f} % | {p90['two_point_05']:.2f} % | <= 5 % |
-| two-point as one vertical line, 0.5 px | {m['vertical_line_05']:.2f} % | {p90['vertical_line_05']:.2f} % | |
-| one-point height, 0.2 px obstacle points | {m['one_point_02']:.2f} % | {p90['one_point_02']:.2f} % | <= 1.5 % |
-| two-point vertical difference, 0.2 px | {m['two_point_02']:.2f} % | {p90['two_point_02']:.2f} % | <= 2 % |
-| 3 m pole height error (vertical line) | {m['pole_error_m']:.4f} m | {p90['pole_error_m']:.4f} m | <= 0.03 m |
-| true value within +/- 1 sigma | {100 * acc['coverage_1sigma']:.1f} % of {acc['coverage_points']} | | 60-75 % |
+| one-point height, 0.5 px: mean abs. rel. error | {m["one_point_05"]:.2f} % | {p90["one_point_05"]:.2f} % | <= 3.5 % |
+| two-point vertical difference, 0.5 px | {m["two_point_05"]:.2f} % | {p90["two_point_05"]:.2f} % | <= 5 % |
+| two-point as one vertical line, 0.5 px | {m["vertical_line_05"]:.2f} % | {p90["vertical_line_05"]:.2f} % | |
+| one-point height, 0.2 px obstacle points | {m["one_point_02"]:.2f} % | {p90["one_point_02"]:.2f} % | <= 1.5 % |
+| two-point vertical difference, 0.2 px | {m["two_point_02"]:.2f} % | {p90["two_point_02"]:.2f} % | <= 2 % |
+| 3 m pole height error (vertical line) | {m["pole_error_m"]:.4f} m | {p90["pole_error_m"]:.4f} m | <= 0.03 m |
+| true value within +/- 1 sigma | {100 * acc["coverage_1sigma"]:.1f} % of {acc["coverage_points"]} | | 60-75 % |
 
 ## Calibration speed (median of {args.repeats} runs)
 

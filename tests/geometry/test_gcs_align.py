@@ -75,8 +75,11 @@ def height_rms_m(
 
 
 def check_points(scene: Scene) -> list[tuple[str, np.ndarray]]:
-    return [(f"{c.name}.{h}", np.array(c.foot_gcs) + [0.0, 0.0, h])
-            for c in scene.check_poles for h in c.marker_heights_m]
+    return [
+        (f"{c.name}.{h}", np.array(c.foot_gcs) + [0.0, 0.0, h])
+        for c in scene.check_poles
+        for h in c.marker_heights_m
+    ]
 
 
 def markers(scene: Scene) -> list[tuple[str, np.ndarray]]:
@@ -117,8 +120,10 @@ def synthetic_alignment(
 
 
 @pytest.mark.parametrize(
-    "station", [(None, None, None), (None, None, 13.0), (-1.0, 0.0, 13.0)],
-    ids=["estimated", "height-given", "given"])
+    "station",
+    [(None, None, None), (None, None, 13.0), (-1.0, 0.0, 13.0)],
+    ids=["estimated", "height-given", "given"],
+)
 def test_exact_points_give_the_exact_map(station: tuple[float | None, ...]) -> None:
     X_wcs, X_gcs, groups, M_true = synthetic_alignment(0, 0.0)
     al = align_points(X_wcs, X_gcs, groups, station)
@@ -168,7 +173,7 @@ def test_exact_calibration_lands_on_the_true_cameras(
 
 
 def test_given_station_is_kept_and_hint_is_used(
-    exact_wcs: tuple[Survey, StereoCalibration]
+    exact_wcs: tuple[Survey, StereoCalibration],
 ) -> None:
     survey, cal_wcs = exact_wcs
     given = gcs_from_wcs(cal_wcs, survey, left_station_gcs=[-1.0, 0.0, 13.0])
@@ -232,6 +237,7 @@ def test_pole_error_of_the_true_cameras_is_the_noise_floor(scene: Scene, noisy_c
     H = pole_error_m(truth, survey).H_m
     est = gcs_from_wcs(noisy_cals[0][2], survey, camera_height_m=13.0)
     assert 0.3 < H < 1.3  # triangulation noise alone at 85 m and 0.5 px: measured 0.72-1.21
-    assert est.extras["gcs_alignment"]["H_m"] == pytest.approx(pole_error_m(est, survey).H_m,
-                                                               rel=0.05)
+    assert est.extras["gcs_alignment"]["H_m"] == pytest.approx(
+        pole_error_m(est, survey).H_m, rel=0.05
+    )
     assert math.isfinite(H)

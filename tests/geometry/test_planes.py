@@ -88,7 +88,8 @@ def test_full_grid_gives_six_planes_of_four_poles_with_coplanar_markers(clean: S
 def test_columns_seen_edge_on_are_rejected(clean: Survey) -> None:
     usable, rejected = candidate_planes(clean)
     columns = {f"P1{c}-P2{c}-P3{c}-P5{c}" for c in range(1, 6)} | {
-        f"P1{c}-P2{c}-P4{c}-P5{c}" for c in range(1, 6)}
+        f"P1{c}-P2{c}-P4{c}-P5{c}" for c in range(1, 6)
+    }
     rejected_columns = [p for p in rejected if p.name in columns]
     assert len(rejected_columns) == 5  # every column runs along the line of sight
     assert all(p.footprint < 0.12 for p in rejected_columns)  # measured 0.012 - 0.106
@@ -295,8 +296,9 @@ def test_regulation_trace_follows_the_paper(clean: Survey) -> None:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_regulated_beats_unregulated_on_marker_positions(scene: Scene, seed: int) -> None:
     survey = noisy(scene, seed)
-    marks = observe_points(scene, [(m, X) for m, _, X in pole_markers(scene)],
-                           np.random.default_rng(99), sigma_px=0.0)
+    marks = observe_points(
+        scene, [(m, X) for m, _, X in pole_markers(scene)], np.random.default_rng(99), sigma_px=0.0
+    )
     X_true = wcs_truth(scene, np.array([p.X_gcs for p in marks]))
     uv_l = [p.uv_left for p in marks]
     uv_r = [p.uv_right for p in marks]

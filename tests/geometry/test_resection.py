@@ -242,8 +242,10 @@ def test_outlier_limit_sigma_values() -> None:
     ks = [outlier_limit_sigma(n, 400) for n in (6, 25, 100, 400)]
     assert ks == sorted(ks)
     # fewer residuals to estimate sigma from: a wider limit
-    assert outlier_limit_sigma(100, 24) > outlier_limit_sigma(100, 200) > outlier_limit_sigma(
-        100, 10**9
+    assert (
+        outlier_limit_sigma(100, 24)
+        > outlier_limit_sigma(100, 200)
+        > outlier_limit_sigma(100, 10**9)
     )
 
 

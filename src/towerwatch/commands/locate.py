@@ -72,8 +72,8 @@ def parse_points(
     w, h = image_size
     outside = [
         f"{pid}:{side}"
-        for pid, l, r in zip(ids, L, R, strict=True)
-        for side, uv in (("left", l), ("right", r))
+        for pid, uv_l, uv_r in zip(ids, L, R, strict=True)
+        for side, uv in (("left", uv_l), ("right", uv_r))
         if uv is not None and not (-0.5 <= uv[0] <= w - 0.5 and -0.5 <= uv[1] <= h - 0.5)
     ]
     if outside:

@@ -16,8 +16,9 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, help="directory for report.md, figures, results.json")
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--scene", default="paper", help="built-in scene name or scene JSON file")
-    p.add_argument("--target-seeds", type=int, default=30,
-                   help="seeds for the target statistics (default 30)")
+    p.add_argument(
+        "--target-seeds", type=int, default=30, help="seeds for the target statistics (default 30)"
+    )
     p.set_defaults(run=run)
 
 
@@ -40,9 +41,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "report": str(out / "report.md"),
         "results": str(out / "results.json"),
-        "table3": {k: {"me_percent": v["me_percent"], "se_m": v["se_m"],
-                       "mean_abs_rel_error_percent": v["mean_abs_rel_error_percent"]}
-                   for k, v in r["table3"].items()},
+        "table3": {
+            k: {
+                "me_percent": v["me_percent"],
+                "se_m": v["se_m"],
+                "mean_abs_rel_error_percent": v["mean_abs_rel_error_percent"],
+            }
+            for k, v in r["table3"].items()
+        },
         "targets_median": r["targets"]["median"],
         "coverage_1sigma": r["targets"]["coverage_1sigma"],
         "seconds": r["timings"]["total_s"],

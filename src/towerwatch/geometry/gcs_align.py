@@ -61,8 +61,14 @@ def R_from_angles(angles_rad: Sequence[float] | Array) -> Array:
     [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
     """
     ax, ay, az = (float(a) for a in angles_rad)
-    cx, sx, cy, sy, cz, sz = (math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay),
-                              math.cos(az), math.sin(az))
+    cx, sx, cy, sy, cz, sz = (
+        math.cos(ax),
+        math.sin(ax),
+        math.cos(ay),
+        math.sin(ay),
+        math.cos(az),
+        math.sin(az),
+    )
     Rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
     Ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
     Rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
@@ -120,8 +126,11 @@ def pole_error_from_points(
 def _stereo_markers(survey: Survey) -> tuple[list[str], Array, Array, Array]:
     pts = [p for p in survey.points if p.uv_left is not None and p.uv_right is not None]
     if len(pts) < 3:
-        raise InputError(f"only {len(pts)} markers are seen in both images; at least 3 are "
-                         "needed to place the reconstruction in GCS", [p.id for p in pts])
+        raise InputError(
+            f"only {len(pts)} markers are seen in both images; at least 3 are "
+            "needed to place the reconstruction in GCS",
+            [p.id for p in pts],
+        )
     return (
         [p.id for p in pts],
         np.array([p.xyz_gcs for p in pts], dtype=np.float64),
@@ -253,8 +262,11 @@ def align_points(
     z0 = np.concatenate([np.zeros(3), C0[idx_free]])
     t0 = max(float(np.max(h2(z0))), 1e-12)
     n = z0.size
-    bounds = [(-_MAX_STEP_RAD, _MAX_STEP_RAD)] * 3 + [(c - _MAX_SHIFT_M, c + _MAX_SHIFT_M)
-                                                     for c in C0[idx_free]] + [(0.0, None)]
+    bounds = (
+        [(-_MAX_STEP_RAD, _MAX_STEP_RAD)] * 3
+        + [(c - _MAX_SHIFT_M, c + _MAX_SHIFT_M) for c in C0[idx_free]]
+        + [(0.0, None)]
+    )
     res = minimize(
         lambda v: v[-1] / t0,
         np.append(z0, t0),
@@ -335,7 +347,8 @@ def gcs_from_wcs(
         "markers": len(ids),
         "not_triangulated": sorted(
             {p.id for p in survey.points if p.uv_left is not None and p.uv_right is not None}
-            - set(ids)),
+            - set(ids)
+        ),
         "converged": al.success,
     }
     return replace(cal_wcs, left=left, right=right, frame="gcs", fits=fits, extras=extras)

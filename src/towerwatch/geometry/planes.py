@@ -92,8 +92,11 @@ def _stereo_poles(survey: Survey, tol_m: float) -> list[_Pole]:
         key = p.pole
         if key is None:  # a marker without a pole joins the first group standing at its x, y
             key = next(
-                (k for k, g in groups.items() if k.startswith("~")
-                 and math.dist(g[0].xyz_gcs[:2], p.xyz_gcs[:2]) <= tol_m),
+                (
+                    k
+                    for k, g in groups.items()
+                    if k.startswith("~") and math.dist(g[0].xyz_gcs[:2], p.xyz_gcs[:2]) <= tol_m
+                ),
                 f"~{p.id}",
             )
         groups.setdefault(key, []).append(p)
@@ -162,8 +165,10 @@ def _spread_subset(poles: list[_Pole], n: int) -> list[_Pole]:
     s = (feet - feet.mean(axis=0)) @ vt[0]
     chosen = [int(np.argmin(s)), int(np.argmax(s))]
     while len(chosen) < n:
-        gaps = [min(abs(s[i] - s[j]) for j in chosen) if i not in chosen else -1.0
-                for i in range(len(poles))]
+        gaps = [
+            min(abs(s[i] - s[j]) for j in chosen) if i not in chosen else -1.0
+            for i in range(len(poles))
+        ]
         chosen.append(int(np.argmax(gaps)))
     return [poles[i] for i in sorted(chosen)]
 
@@ -181,8 +186,13 @@ def candidate_planes(
             if length <= tol_m:
                 continue
             n = np.array([-d[1], d[0]]) / length
-            lines.add(frozenset(k for k, q in enumerate(poles)
-                                if abs(float((q.foot_xy - poles[i].foot_xy) @ n)) <= tol_m))
+            lines.add(
+                frozenset(
+                    k
+                    for k, q in enumerate(poles)
+                    if abs(float((q.foot_xy - poles[i].foot_xy) @ n)) <= tol_m
+                )
+            )
     maximal = [a for a in lines if not any(a < b for b in lines)]
     usable: list[CalibrationPlane] = []
     rejected: list[CalibrationPlane] = []
@@ -214,8 +224,7 @@ def _score(
 ) -> tuple[float, str]:
     """Greedy preference: pole count first, then informative new azimuths, then coverage."""
     fill = min(len(plane.poles), poles_per_plane) / poles_per_plane
-    novelty = min((_sin_between(plane.direction_deg, c.direction_deg) for c in chosen),
-                  default=1.0)
+    novelty = min((_sin_between(plane.direction_deg, c.direction_deg) for c in chosen), default=1.0)
     cover = len(set(plane.poles) - covered) / len(plane.poles)
     return (3.0 * fill + _obliquity_quality(plane) * (1.0 + novelty) + cover, plane.name)
 
@@ -289,12 +298,17 @@ def _views(survey: Survey, planes: Sequence[CalibrationPlane]) -> _Views:
     uv: dict[Side, list[Array]] = {"left": [], "right": []}
     ids: list[list[str]] = []
     for plane in planes:
-        pts = [by_id[i] for i in plane.ids if i in by_id
-               and by_id[i].uv_left is not None and by_id[i].uv_right is not None]
+        pts = [
+            by_id[i]
+            for i in plane.ids
+            if i in by_id and by_id[i].uv_left is not None and by_id[i].uv_right is not None
+        ]
         if len(pts) < 4:
             raise DegenerateSurvey(
                 f"plane {plane.name} has {len(pts)} markers seen in both images; at least 4 "
-                "are needed", [p.id for p in pts])
+                "are needed",
+                [p.id for p in pts],
+            )
         obj.append(plane.local_from_gcs(np.array([p.xyz_gcs for p in pts])))
         for side in SIDES:
             uv[side].append(np.array([p.uv(side) for p in pts], dtype=np.float64))
@@ -302,8 +316,9 @@ def _views(survey: Survey, planes: Sequence[CalibrationPlane]) -> _Views:
     return _Views(obj, uv, ids)
 
 
-def _view_fit(views: _Views, cam: Camera, poses: list[tuple[Array, Array]],
-              side: Side) -> tuple[CameraFit, list[float]]:
+def _view_fit(
+    views: _Views, cam: Camera, poses: list[tuple[Array, Array]], side: Side
+) -> tuple[CameraFit, list[float]]:
     """Residuals of every plane view; a marker in several planes keeps its largest residual."""
     worst: dict[str, tuple[float, float]] = {}
     sq, n, per_view = 0.0, 0, []
@@ -324,11 +339,13 @@ def _mono_calibrate(
     """Zhang's method for one camera over the plane views: its K."""
     try:
         _, K, _, _, _ = cv2.calibrateCamera(
-            views.obj, views.uv[side], survey.image_size_of(side), K0.copy(), d0.copy(),
-            flags=flags)
+            views.obj, views.uv[side], survey.image_size_of(side), K0.copy(), d0.copy(), flags=flags
+        )
     except cv2.error as exc:
-        raise DegenerateSurvey(f"{side} camera: Zhang's method failed ({exc.msg.strip()})",
-                               [i for ids in views.ids for i in ids]) from None
+        raise DegenerateSurvey(
+            f"{side} camera: Zhang's method failed ({exc.msg.strip()})",
+            [i for ids in views.ids for i in ids],
+        ) from None
     return np.asarray(K, dtype=np.float64)
 
 
@@ -346,12 +363,23 @@ def _stereo_calibrate(
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     try:
         out = cv2.stereoCalibrateExtended(
-            views.obj, views.uv["left"], views.uv["right"], K["left"].copy(), d["left"].copy(),
-            K["right"].copy(), d["right"].copy(), survey.image_size, np.eye(3),
-            np.zeros((3, 1)), flags=flags, criteria=criteria)
+            views.obj,
+            views.uv["left"],
+            views.uv["right"],
+            K["left"].copy(),
+            d["left"].copy(),
+            K["right"].copy(),
+            d["right"].copy(),
+            survey.image_size,
+            np.eye(3),
+            np.zeros((3, 1)),
+            flags=flags,
+            criteria=criteria,
+        )
     except cv2.error as exc:
-        raise DegenerateSurvey(f"stereo calibration failed ({exc.msg.strip()})",
-                               [i for ids in views.ids for i in ids]) from None
+        raise DegenerateSurvey(
+            f"stereo calibration failed ({exc.msg.strip()})", [i for ids in views.ids for i in ids]
+        ) from None
     _, K_l, dist_l, K_r, dist_r, R, T, _, _, rvecs, tvecs, _ = out
     f64 = np.float64
     R_lr: Array = np.asarray(R, dtype=f64)
@@ -359,10 +387,11 @@ def _stereo_calibrate(
     if not (np.all(np.isfinite(R_lr)) and np.all(np.isfinite(T_lr))) or not np.any(T_lr):
         raise DegenerateSurvey("stereo calibration gives no usable baseline")
     left = Camera(np.asarray(K_l, dtype=f64), np.asarray(dist_l, dtype=f64).ravel())
-    right = Camera(np.asarray(K_r, dtype=f64), np.asarray(dist_r, dtype=f64).ravel(), R_lr,
-                   T_lr)
-    poses = [(np.asarray(cv2.Rodrigues(rv)[0], dtype=f64), np.asarray(tv, dtype=f64).ravel())
-             for rv, tv in zip(rvecs, tvecs, strict=True)]
+    right = Camera(np.asarray(K_r, dtype=f64), np.asarray(dist_r, dtype=f64).ravel(), R_lr, T_lr)
+    poses = [
+        (np.asarray(cv2.Rodrigues(rv)[0], dtype=f64), np.asarray(tv, dtype=f64).ravel())
+        for rv, tv in zip(rvecs, tvecs, strict=True)
+    ]
     return _Stereo(left, right, poses)
 
 
@@ -410,17 +439,20 @@ def calibrate_planes(
         stereo_flags |= cv2.CALIB_SAME_FOCAL_LENGTH
     st = _stereo_calibrate(survey, views, stereo_flags, mono, d0)
     poses_r = [(st.right.R @ R, st.right.R @ t + st.right.t) for R, t in st.poses_left]
-    behind = [p.name for p, obj, (R, t) in zip(planes, views.obj, st.poses_left, strict=True)
-              if np.any((obj @ R.T + t)[:, 2] <= 0)]
+    behind = [
+        p.name
+        for p, obj, (R, t) in zip(planes, views.obj, st.poses_left, strict=True)
+        if np.any((obj @ R.T + t)[:, 2] <= 0)
+    ]
     if behind:
-        raise DegenerateSurvey(f"stereo calibration puts planes behind the left camera: "
-                               f"{', '.join(behind)}")
+        raise DegenerateSurvey(
+            f"stereo calibration puts planes behind the left camera: {', '.join(behind)}"
+        )
     fit_l, view_l = _view_fit(views, st.left, st.poses_left, "left")
     fit_r, view_r = _view_fit(views, st.right, poses_r, "right")
     extras: dict[str, Any] = {
         "mono_focal_px": {s: 0.5 * float(mono[s][0, 0] + mono[s][1, 1]) for s in SIDES},
-        "mono_principal_point_px": {s: [float(mono[s][0, 2]), float(mono[s][1, 2])]
-                                    for s in SIDES},
+        "mono_principal_point_px": {s: [float(mono[s][0, 2]), float(mono[s][1, 2])] for s in SIDES},
         "planes": [p.as_dict() for p in planes],
         "plane_rms_px": {p.name: [a, b] for p, a, b in zip(planes, view_l, view_r, strict=True)},
         "same_focal": same_focal,
@@ -433,5 +465,11 @@ def calibrate_planes(
     if hint:
         extras["gcs_hint"] = hint
     return StereoCalibration(
-        image_size=survey.image_size, left=st.left, right=st.right, frame="wcs",
-        method="planes", fits={"left": fit_l, "right": fit_r}, extras=extras)
+        image_size=survey.image_size,
+        left=st.left,
+        right=st.right,
+        frame="wcs",
+        method="planes",
+        fits={"left": fit_l, "right": fit_r},
+        extras=extras,
+    )

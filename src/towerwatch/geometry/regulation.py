@@ -47,10 +47,13 @@ def scaled_right_survey(survey: Survey, k: float) -> Survey:
         lab = intrinsics["right"]
         sig_f = None if lab.sigma_f_px is None else lab.sigma_f_px * k
         sig_c = None if lab.sigma_c_px is None else lab.sigma_c_px * k
-        intrinsics = {**intrinsics, "right": replace(lab, K=S @ lab.K, sigma_f_px=sig_f,
-                                                      sigma_c_px=sig_c)}
-    return replace(survey, points=tuple(pts), intrinsics=intrinsics,
-                   right_scale=survey.right_scale * k)
+        intrinsics = {
+            **intrinsics,
+            "right": replace(lab, K=S @ lab.K, sigma_f_px=sig_f, sigma_c_px=sig_c),
+        }
+    return replace(
+        survey, points=tuple(pts), intrinsics=intrinsics, right_scale=survey.right_scale * k
+    )
 
 
 def camera_in_unscaled_pixels(cam: Camera, k: float) -> Camera:

@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from towerwatch.geometry.calibration import StereoCalibration, perturbed
 from towerwatch.geometry.camera import Camera, depth_m, normalized_from_pixels, project
@@ -187,9 +187,9 @@ def _check_points(cal: StereoCalibration, X: Array, names: list[str]) -> None:
 
 
 def _parse_pixels(
-    uv_left: Sequence[Sequence[float]] | Array,
-    uv_right: Sequence[Sequence[float]] | Array,
-    sigma_px: float | Sequence[float],
+    uv_left: ArrayLike,
+    uv_right: ArrayLike,
+    sigma_px: ArrayLike,
     ids: Sequence[str] | None,
 ) -> tuple[Array, Array, Array, list[str]]:
     L = np.atleast_2d(np.asarray(uv_left, dtype=np.float64))
@@ -250,18 +250,20 @@ def _refine_points(
         r = _residuals(cams, X, uvs)
         JtJ = np.einsum("nki,nkj->nij", J, J)
         Jtr = np.einsum("nki,nk->ni", J, r)
-        step = -np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        # A tiny Levenberg damping keeps a degenerate point from stopping the others.
+        damp = 1e-12 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+        step = -np.linalg.solve(JtJ + damp + 1e-300 * np.eye(3), Jtr[..., None])[..., 0]
         X = X + step
-        if np.max(np.linalg.norm(step, axis=1)) < 1e-9:
+        if not np.all(np.isfinite(X)) or np.max(np.linalg.norm(step, axis=1)) < 1e-9:
             break
     return X, jac(X)
 
 
 def triangulate(
     cal: StereoCalibration,
-    uv_left: Sequence[Sequence[float]] | Array,
-    uv_right: Sequence[Sequence[float]] | Array,
-    sigma_px: float | Sequence[float] = 0.5,
+    uv_left: ArrayLike,
+    uv_right: ArrayLike,
+    sigma_px: ArrayLike = 0.5,
     ids: Sequence[str] | None = None,
 ) -> Reconstruction:
     """Reconstruct N point pairs (pixels (N, 2) each) in the calibration's frame, metres."""
@@ -275,6 +277,18 @@ def triangulate(
         except TriangulationError:
             raise TriangulationError("the two rays are parallel", [names[i]]) from None
     X, J = _refine_points(cams, X0, (L, Rt))
+    JtJ = np.einsum("nki,nkj->nij", J, J)
+    unstable = [
+        names[i]
+        for i in range(n)
+        if not (
+            np.all(np.isfinite(X[i]))
+            and np.all(np.isfinite(JtJ[i]))
+            and np.linalg.cond(JtJ[i]) < 1e12
+        )
+    ]
+    if unstable:
+        raise TriangulationError("no stable reconstruction (rays do not pin the point)", unstable)
     _check_points(cal, X, names)
     # Pixel parts are independent per point; the calibration part correlates the points.
     Jw = J / sig[:, None, None]
@@ -322,9 +336,9 @@ class VerticalLine:
 
 def triangulate_vertical(
     cal: StereoCalibration,
-    uv_left: Sequence[Sequence[float]] | Array,
-    uv_right: Sequence[Sequence[float]] | Array,
-    sigma_px: float | Sequence[float] = 0.5,
+    uv_left: ArrayLike,
+    uv_right: ArrayLike,
+    sigma_px: ArrayLike = 0.5,
     ids: Sequence[str] | None = None,
 ) -> VerticalLine:
     """Reconstruct K >= 2 points known to lie on one vertical line (a pole, an upright object).

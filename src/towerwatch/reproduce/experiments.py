@@ -126,6 +126,12 @@ def vertical_line_heights(cal: StereoCalibration, c: ObstacleClicks) -> tuple[Ar
     return np.array(h), np.array(s)
 
 
+def true_calibration(scene: Scene) -> StereoCalibration:
+    """The scene's true cameras as a GCS calibration (no covariance)."""
+    left, right = true_cameras(scene)
+    return StereoCalibration(scene.image_size, left, right, frame="gcs", method="truth")
+
+
 def partial_survey(scene: Scene, survey: Survey) -> Survey:
     """The survey restricted to the scene's partial-calibration poles."""
     keep = {p.id for p in survey.points if p.pole in set(scene.partial_poles)}
@@ -186,13 +192,29 @@ def table1(scene: Scene, seed: int, sigma_px: float = 0.5) -> dict[str, Any]:
         obj.append(o)
         uv_l.append(project(left, X) + rng.normal(0, sigma_px, (len(X), 2)))
         uv_r.append(project(right, X) + rng.normal(0, sigma_px, (len(X), 2)))
-    cal = calibrate_boards(obj, uv_l, uv_r, scene.image_size,
-                           names=[b.name for b in scene.checkerboards])
+    # The 80 m boards leave the focal length undetermined: the product refuses such a
+    # calibration, so the guard is switched off here to show what it would have returned.
+    # Distortion is held at zero: these views cannot determine it either (k2 ~ -1e5 if freed).
+    cal = calibrate_boards(
+        obj,
+        uv_l,
+        uv_r,
+        scene.image_size,
+        names=[b.name for b in scene.checkerboards],
+        max_focal_sigma_ratio=None,
+        fix_distortion=True,
+    )
     # P1..P6: top row left/middle/right and bottom row of the first board's inner corners.
     cols, rows = scene.checkerboards[0].squares
     nc = cols - 1
-    grid = [(0, 0), (0, nc // 2), (0, nc - 1), (rows - 2, 0), (rows - 2, nc // 2),
-            (rows - 2, nc - 1)]
+    grid = [
+        (0, 0),
+        (0, nc // 2),
+        (0, nc - 1),
+        (rows - 2, 0),
+        (rows - 2, nc // 2),
+        (rows - 2, nc - 1),
+    ]
     idx = [r * nc + c for r, c in grid]
     rec = triangulate(cal, uv_l[0][idx], uv_r[0][idx], sigma_px)
     pairs = [(0, 1), (1, 2), (2, 5), (0, 3), (3, 4), (4, 5)]
@@ -200,7 +222,14 @@ def table1(scene: Scene, seed: int, sigma_px: float = 0.5) -> dict[str, Any]:
     real = [float(np.linalg.norm(o0[a] - o0[b])) for a, b in pairs]
     recon = [float(np.linalg.norm(rec.X[a] - rec.X[b])) for a, b in pairs]
     true_base = float(np.linalg.norm(left.center_gcs - right.center_gcs))
+    clicks = click_obstacles(scene, rng_for(seed, _OBSTACLE), sigma_px)
+    obstacle = summarize_heights(two_point_heights(cal, clicks), paper.OBSTACLE_HEIGHT_M)
     return {
+        "obstacle_two_point": obstacle,
+        "focal_sigma_percent": {
+            s: 100 * cal.extras["mono_intrinsics_sigma_px"][s]["fx"] / cal.camera(s).K[0, 0]
+            for s in ("left", "right")
+        },
         "points_wcs_m": rec.X.tolist(),
         "pairs": [f"P{a + 1}-P{b + 1}" for a, b in pairs],
         "real_m": real,
@@ -213,8 +242,9 @@ def table1(scene: Scene, seed: int, sigma_px: float = 0.5) -> dict[str, Any]:
     }
 
 
-def _overlap_fraction(left: Camera, right: Camera, size: tuple[int, int], depth_y_m: float
-                      ) -> float:
+def _overlap_fraction(
+    left: Camera, right: Camera, size: tuple[int, int], depth_y_m: float
+) -> float:
     """Share of the left image whose rays, at the plane y = depth, land inside the right image."""
     w, h = size
     u, v = np.meshgrid(np.linspace(0, w - 1, 97), np.linspace(0, h - 1, 55))
@@ -246,8 +276,9 @@ def area_ratios(scene: Scene, survey: Survey) -> dict[str, Any]:
     }
 
 
-def table2(scene: Scene, cal: StereoCalibration, seed: int, sigma_px: float = 0.5
-           ) -> dict[str, Any]:
+def table2(
+    scene: Scene, cal: StereoCalibration, seed: int, sigma_px: float = 0.5
+) -> dict[str, Any]:
     """Table 2: the 3 m pole (markers 1 m .. 4 m) at the check positions."""
     rng = rng_for(seed, _POLES)
     vertical, free = [], []
@@ -275,8 +306,9 @@ def table2(scene: Scene, cal: StereoCalibration, seed: int, sigma_px: float = 0.
     }
 
 
-def _sample_plane_subsets(survey: Survey, rng: np.random.Generator, draws: int
-                          ) -> list[tuple[int, set[str]]]:
+def _sample_plane_subsets(
+    survey: Survey, rng: np.random.Generator, draws: int
+) -> list[tuple[int, set[str]]]:
     """The paper's random process: 3-6 of the planes, 2-4 poles of each, `draws` times each."""
     planes = group_planes(survey)
     out = []
@@ -310,8 +342,14 @@ def partial_study(
     """
     rng = rng_for(seed, _PARTIAL + (0 if calibrate == "planes" else 100))
     exact = click_obstacles(scene, rng, 0.0)
-    exact = ObstacleClicks(exact.names, exact.foot_left, exact.foot_right, exact.top_left,
-                           exact.top_right, clicks.sigma_px)
+    exact = ObstacleClicks(
+        exact.names,
+        exact.foot_left,
+        exact.foot_right,
+        exact.top_left,
+        exact.top_right,
+        clicks.sigma_px,
+    )
     poles_xy = {p.pole: p.xyz_gcs[:2] for p in survey.points if p.pole is not None}
     all_xy = np.array(list(poles_xy.values()))
     if calibrate == "planes":
@@ -320,15 +358,18 @@ def partial_study(
         measure: Callable[[StereoCalibration, ObstacleClicks], Array] = two_point_heights
     else:
         names = sorted(poles_xy)
-        subsets = [(n, set(rng.choice(names, size=n, replace=False).tolist()))
-                   for n in (3, 4, 5, 6, 8, 10, 12, 16, 20, 25) for _ in range(draws)]
+        subsets = [
+            (n, set(rng.choice(names, size=n, replace=False).tolist()))
+            for n in (3, 4, 5, 6, 8, 10, 12, 16, 20, 25)
+            for _ in range(draws)
+        ]
         fit_cal = calibrate_resection
 
         def measure(cal: StereoCalibration, c: ObstacleClicks) -> Array:
             return one_point_heights(cal, c)[0]
 
     truth = paper.OBSTACLE_HEIGHT_M
-    rows = []
+    rows: list[dict[str, Any]] = []
     for n, poles in subsets:
         sub = survey.subset({p.id for p in survey.points if p.pole in poles})
         ratio = area_ratio_percent(np.array([poles_xy[p] for p in poles]), all_xy)
@@ -339,10 +380,21 @@ def partial_study(
             reason = ""
         except GeometryError as exc:
             err, err_cal, reason = float("nan"), float("nan"), str(exc).split(" (ids")[0]
-        rows.append({"n_poles": n, "poles": sorted(poles), "area_percent": ratio,
-                     "error_m": err, "calibration_error_m": err_cal, "refused": reason})
-    out: dict[str, Any] = {"method": calibrate, "samples": rows,
-                           "refused": int(sum(1 for r in rows if r["refused"]))}
+        rows.append(
+            {
+                "n_poles": n,
+                "poles": sorted(poles),
+                "area_percent": ratio,
+                "error_m": err,
+                "calibration_error_m": err_cal,
+                "refused": reason,
+            }
+        )
+    out: dict[str, Any] = {
+        "method": calibrate,
+        "samples": rows,
+        "refused": int(sum(1 for r in rows if r["refused"])),
+    }
     for key, tag in (("error_m", ""), ("calibration_error_m", "calibration_")):
         keep = keep_best([r[key] for r in rows], [r["n_poles"] for r in rows])
         kept = [r for r, k in zip(rows, keep, strict=True) if k and np.isfinite(r[key])]
@@ -351,10 +403,17 @@ def partial_study(
         for r in kept:
             by_n.setdefault(r["n_poles"], []).append(r[key])
         out[f"{tag}kept"] = len(kept)
-        out[f"{tag}mean_error_by_poles_m"] = {str(k): float(np.mean(v))
-                                              for k, v in sorted(by_n.items())}
-        out[f"{tag}fit"] = {"a_m": fit.a, "b_per_percent": fit.b, "a_ci_m": list(fit.a_ci),
-                            "b_ci": list(fit.b_ci), "n": fit.n, "rms_m": fit.rms}
+        out[f"{tag}mean_error_by_poles_m"] = {
+            str(k): float(np.mean(v)) for k, v in sorted(by_n.items())
+        }
+        out[f"{tag}fit"] = {
+            "a_m": fit.a,
+            "b_per_percent": fit.b,
+            "a_ci_m": list(fit.a_ci),
+            "b_ci": list(fit.b_ci),
+            "n": fit.n,
+            "rms_m": fit.rms,
+        }
     return out
 
 
@@ -366,8 +425,15 @@ def target_statistics(scene: Scene, seeds: range, sigma_px: float = 0.5) -> dict
     """
     truth = paper.OBSTACLE_HEIGHT_M
     per_seed: dict[str, list[float]] = {
-        k: [] for k in ("one_point_05", "two_point_05", "one_point_02", "two_point_02",
-                        "vertical_line_05", "pole_error_m")
+        k: []
+        for k in (
+            "one_point_05",
+            "two_point_05",
+            "one_point_02",
+            "two_point_02",
+            "vertical_line_05",
+            "pole_error_m",
+        )
     }
     inside, total = 0, 0
     for seed in seeds:
@@ -382,7 +448,8 @@ def target_statistics(scene: Scene, seeds: range, sigma_px: float = 0.5) -> dict
             if tag == "05":
                 hv, sv = vertical_line_heights(cal, clicks)
                 per_seed["vertical_line_05"].append(
-                    float(np.mean(np.abs(hv - truth)) / truth * 100))
+                    float(np.mean(np.abs(hv - truth)) / truth * 100)
+                )
                 inside += int(np.sum(np.abs(h1 - truth) <= s1) + np.sum(np.abs(hv - truth) <= sv))
                 total += 2 * len(h1)
         per_seed["pole_error_m"].append(table2(scene, cal, seed)["vertical_line_average_error_m"])

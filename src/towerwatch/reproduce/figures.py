@@ -33,8 +33,9 @@ def setup_top_view(scene: Scene, path: Path) -> None:
     part = [(g.x_m[int(p[2]) - 1], g.y_m[int(p[1]) - 1]) for p in scene.partial_poles]
     if part:
         px, py = zip(*part, strict=True)
-        ax.scatter(px, py, facecolors="none", edgecolors="tab:orange", s=120,
-                   label="partial subset")
+        ax.scatter(
+            px, py, facecolors="none", edgecolors="tab:orange", s=120, label="partial subset"
+        )
     ox = [o.foot_gcs[0] for o in scene.obstacles]
     oy = [o.foot_gcs[1] for o in scene.obstacles]
     ax.scatter(ox, oy, marker="^", c="tab:red", label="1.72 m obstacle")
@@ -45,8 +46,13 @@ def setup_top_view(scene: Scene, path: Path) -> None:
         ax.scatter([cam.position_gcs[0]], [cam.position_gcs[1]], marker="o", c="tab:blue")
     ax.annotate("cameras (13 m)", (scene.left.position_gcs[0], 2.0))
     b = scene.checkerboards[0]
-    ax.plot([b.center_gcs[0] - b.size_m[0] / 2, b.center_gcs[0] + b.size_m[0] / 2],
-            [b.center_gcs[1]] * 2, c="tab:purple", lw=3, label="checkerboard (4 m)")
+    ax.plot(
+        [b.center_gcs[0] - b.size_m[0] / 2, b.center_gcs[0] + b.size_m[0] / 2],
+        [b.center_gcs[1]] * 2,
+        c="tab:purple",
+        lw=3,
+        label="checkerboard (4 m)",
+    )
     ax.set_xlabel("x across the line (m)")
     ax.set_ylabel("y along the line (m)")
     ax.set_title(f"Scene '{scene.name}' seen from above")
@@ -120,13 +126,29 @@ def partial_by_area(studies: dict[str, dict[str, Any]], path: Path) -> None:
         for tag, label, style in _PARTIAL_KINDS:
             key = f"{tag}error_m"
             rows = [r for r in st["samples"] if np.isfinite(r[key])]
-            pts = ax.scatter([r["area_percent"] for r in rows], [r[key] for r in rows], s=8,
-                             alpha=0.4, marker="o" if not tag else "x")
+            pts = ax.scatter(
+                [r["area_percent"] for r in rows],
+                [r[key] for r in rows],
+                s=8,
+                alpha=0.4,
+                marker="o" if not tag else "x",
+            )
             f = st[f"{tag}fit"]
-            fit = ExponentialFit(f["a_m"], f["b_per_percent"], tuple(f["a_ci_m"]),
-                                 tuple(f["b_ci"]), f["n"], f["rms_m"])
-            ax.plot(x, fit(x), style, color=pts.get_facecolor()[0][:3],
-                    label=f"{name}, {label}: {fit.a:.3g} exp(-{fit.b:.3g} x)")
+            fit = ExponentialFit(
+                f["a_m"],
+                f["b_per_percent"],
+                tuple(f["a_ci_m"]),
+                tuple(f["b_ci"]),
+                f["n"],
+                f["rms_m"],
+            )
+            ax.plot(
+                x,
+                fit(x),
+                style,
+                color=np.asarray(pts.get_facecolor())[0, :3],
+                label=f"{name}, {label}: {fit.a:.3g} exp(-{fit.b:.3g} x)",
+            )
     ax.set_xlabel("distribution-area ratio x (%)")
     ax.set_ylabel("mean |height error| (m)")
     ax.set_yscale("log")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 OBSTACLE_HEIGHT_M = 1.72
 POLE_HEIGHT_M = 3.0
 
@@ -29,7 +31,7 @@ H_AFTER_REGULATION_M = 0.2668
 H_PARTIAL_M = 4.1326
 
 # Table 3: the 1.72 m obstacle at 9 positions.
-TABLE3 = {
+TABLE3: dict[str, dict[str, Any]] = {
     "before_f_regulation": {
         "heights_m": (1.5122, 1.7665, 1.4519, 1.3856, 1.4370, 1.4680, 1.4018, 1.4139, 1.4918),
         "me_percent": 13.90,

@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 
 from towerwatch.fileio import write_atomic
-from towerwatch.geometry.gcs_align import alignment_error
+from towerwatch.geometry.gcs_align import alignment_error, gcs_from_wcs
+from towerwatch.geometry.resection import calibrate_resection
 from towerwatch.reproduce import experiments as ex
 from towerwatch.reproduce import figures, paper
 from towerwatch.sim.scene import Scene
@@ -65,7 +66,7 @@ def run_all(scene: Scene, seed: int, target_seeds: int = TARGET_SEEDS) -> dict[s
     cal_times = []
     for _ in range(5):
         t1 = time.perf_counter()
-        ex.calibrate_resection(survey)
+        calibrate_resection(survey)
         cal_times.append(time.perf_counter() - t1)
     timings["resection_calibration_100_points_median_s"] = float(np.median(cal_times))
     results: dict[str, Any] = {
@@ -86,11 +87,12 @@ def run_all(scene: Scene, seed: int, target_seeds: int = TARGET_SEEDS) -> dict[s
         },
         "alignment_H_m": {
             "planes_before_regulation": alignment_error(
-                ex.gcs_from_wcs(cals["before"], survey), survey
+                gcs_from_wcs(cals["before"], survey), survey
             ),
             "planes_after_regulation": alignment_error(cals["gcs"], survey),
             "planes_partial": alignment_error(cals["partial"], t3["partial_survey"]),
             "resection": alignment_error(cals["resection"], survey),
+            "true_cameras": alignment_error(ex.true_calibration(scene), survey),
         },
         "table3": {k: t3["methods"][k] for k in TABLE3_ORDER},
         "partial": {
@@ -181,7 +183,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         "| pair | " + " | ".join(t1["pairs"]) + " | average error m |",
         "|---|" + "---|" * (len(t1["pairs"]) + 1),
         "| real (ours) | " + " | ".join(f"{v:.2f}" for v in t1["real_m"]) + " | |",
-        "| reconstructed (ours) | " + " | ".join(f"{v:.2f}" for v in t1["reconstructed_m"])
+        "| reconstructed (ours) | "
+        + " | ".join(f"{v:.2f}" for v in t1["reconstructed_m"])
         + f" | {t1['average_error_m']:.2f} |",
         "| real (paper) | " + " | ".join(f"{v:.2f}" for v in paper.TABLE1_REAL_M) + " | |",
         "| reconstructed (paper) | "
@@ -192,8 +195,20 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{t1['focal_px']['right']:.0f} px (true 5184 / 5088) and a baseline of "
         f"{t1['baseline_m']:.2f} m (true {t1['true_baseline_m']:.2f} m). A 4 m board at 80 m "
         "spans about 200 px: its five views barely constrain perspective, so focal length "
-        "and distance trade off freely. Our corner pairs are inner corners 1.5 m and 2 m apart "
-        "rather than the paper's 2 m and 3 m.",
+        f"and distance trade off freely (the focal length's own 1-sigma is "
+        f"{t1['focal_sigma_percent']['left']:.0f} % / {t1['focal_sigma_percent']['right']:.0f} %"
+        " of f; towerwatch refuses such a calibration, and the guard was switched off here). "
+        "Our corner pairs are inner corners 1.5 m and 2 m apart rather than the paper's 2 m and "
+        "3 m.",
+        "",
+        "Here the simulation disagrees with the paper. Distances on the board itself come out "
+        "nearly right, because the calibration was fitted to exactly those corners; the "
+        "failure shows as soon as the calibration is used off the board: the 1.72 m obstacle "
+        f"measures {t1['obstacle_two_point']['mean_abs_rel_error_percent']:.0f} % wrong on "
+        f"average (mean of the nine heights "
+        f"{np.mean(t1['obstacle_two_point']['heights_m']):.2f} m) with this calibration. The "
+        "paper's 16.58 m errors on the board's own corners need more than ideal clicks: a "
+        "warped board or corner detections of several pixels would do it.",
         "",
         "## Calibration area over the overlapping field of view",
         "",
@@ -222,7 +237,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         "| planes + GCS, vertical line | "
         + " | ".join(f"{v:.3f}" for v in t2["planes_gcs"]["vertical_line_m"])
         + f" | {t2['planes_gcs']['vertical_line_average_error_m']:.3f} |",
-        "| paper | " + " | ".join(f"{v:.3f}" for v in paper.TABLE2_HEIGHTS_M)
+        "| paper | "
+        + " | ".join(f"{v:.3f}" for v in paper.TABLE2_HEIGHTS_M)
         + f" | {paper.TABLE2_AVERAGE_ERROR_M:.3f} |",
         "",
         "Our check poles stand between the calibration positions and were not used to "
@@ -236,13 +252,19 @@ def render_markdown(r: dict[str, Any]) -> str:
         "|---|---|---|---|---|",
     ]
     for s in reg:
-        L.append(f"| {s['iteration']} | {s['k']:.6f} | {s['fl_px']:.1f} | {s['fr_px']:.1f} | "
-                 f"{s['fl_px'] - s['fr_px']:.2f} |")
+        L.append(
+            f"| {s['iteration']} | {s['k']:.6f} | {s['fl_px']:.1f} | {s['fr_px']:.1f} | "
+            f"{s['fl_px'] - s['fr_px']:.2f} |"
+        )
     L += [
         "",
         f"Paper: {paper.REGULATION_ITERATIONS} calibrations, final |fl - fr| = "
         f"{paper.REGULATION_FINAL_EPSILON_PX} px, focal lengths {paper.FOCAL_AFTER_PX['left']} / "
-        f"{paper.FOCAL_AFTER_PX['right']} px. Ours: {len(reg)} calibrations. The fl and fr "
+        f"{paper.FOCAL_AFTER_PX['right']} px. Ours: {len(reg)} calibrations. Zhang's method is "
+        "equivariant under image scaling once the principal point it holds moves with the "
+        "resized image, so k2 = fl1 / fr1 (Eq. 1) lands at once; holding the principal point "
+        "at the unscaled image centre instead, we measured 8 calibrations, close to the "
+        "paper's 9. The fl and fr "
         "here are the per-camera Zhang estimates; the stereo step assumes equal focal lengths "
         "(the paper's 'ideal stereo vision model'), which is why regulation matters for the "
         "planes method. For the resection method, which estimates each focal length on its "
@@ -261,6 +283,13 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{paper.H_AFTER_REGULATION_M} |",
         f"| planes, partial poles | {_f(H['planes_partial'], 3)} | {paper.H_PARTIAL_M} |",
         f"| resection (ours, no alignment step needed) | {_f(H['resection'], 3)} | |",
+        f"| the true cameras (noise floor of the clicks) | {_f(H['true_cameras'], 3)} | |",
+        "",
+        "H is computed from markers triangulated from their clicks, so even perfect cameras "
+        "leave an H of the size in the last row: at 85 m a 0.5 px click moves a triangulated "
+        "point by about 0.5 m in depth. After regulation the planes method reaches that floor; "
+        "the paper's 0.27 m suggests finer clicks than our 0.5 px, or an H taken over fewer "
+        "poles.",
         "",
         "## Table 3: the 1.72 m obstacle at 9 positions",
         "",
@@ -311,10 +340,12 @@ def render_markdown(r: dict[str, Any]) -> str:
         L += [
             f"| {name}: poles | " + " | ".join(by_n) + " |",
             "|---|" + "---|" * len(by_n),
-            "| mean error, clicked points, m | " + " | ".join(f"{v:.3f}" for v in by_n.values())
+            "| mean error, clicked points, m | "
+            + " | ".join(f"{v:.3f}" for v in by_n.values())
             + " |",
             "| mean error, calibration only, m | "
-            + " | ".join(f"{by_n_cal.get(k, float('nan')):.3f}" for k in by_n) + " |",
+            + " | ".join(f"{by_n_cal.get(k, float('nan')):.3f}" for k in by_n)
+            + " |",
             "",
         ]
     L += [
@@ -338,7 +369,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{tg['coverage_points']} | 60-75 % | |",
         "",
         "90th percentiles over the seeds: "
-        + ", ".join(f"{k} {v:.3g}" for k, v in tg["p90"].items()) + ".",
+        + ", ".join(f"{k} {v:.3g}" for k, v in tg["p90"].items())
+        + ".",
         "",
         f"Single-seed Table 3 values above move by about a third of their size from seed to "
         f"seed (nine positions share one calibration), which is why the targets use medians "
