@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/run_geometry.py --seeds 100 --out docs/benchmarks.md
 
 Accuracy figures are medians over seeds on the simulated paper scene; speed is the median of
-repeated runs, with a bare OpenCV DLT-free `cv2.calibrateCamera` call timed in the same run
-for a machine-independent ratio.
+repeated runs, with a bare `cv2.calibrateCamera` call on the same markers timed in the same run,
+so the ratio holds across machines.
 """
 
 from __future__ import annotations

@@ -6,8 +6,6 @@ line naming the problem (and point ids) and no output file written, 1 otherwise.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import re
@@ -16,8 +14,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_helpers import run
 
-from towerwatch.cli import main
 from towerwatch.formats.calibration_file import CALIBRATION_FORMAT, calibration_from_dict
 from towerwatch.formats.survey_file import survey_to_dict
 from towerwatch.geometry.camera import Camera, project
@@ -29,17 +27,6 @@ from towerwatch.sim.observe import (
     true_cameras,
 )
 from towerwatch.sim.scene import Scene, load_scene
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    """(exit status, stdout, stderr) of one command line."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(argv)
-        except SystemExit as exc:  # argparse
-            code = int(exc.code)
-    return code, out.getvalue(), err.getvalue()
 
 
 def write(path: Path, obj: Any) -> Path:

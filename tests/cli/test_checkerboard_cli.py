@@ -6,8 +6,6 @@ success, 2 on unusable input with one stderr line naming the problem and no outp
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
 from pathlib import Path
@@ -15,23 +13,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from cli_helpers import run
 
-from towerwatch.cli import main
 from towerwatch.formats.calibration_file import CALIBRATION_FORMAT, calibration_from_dict
 from towerwatch.sim.board_images import LabRig, lab_image_pairs, lab_rig
 
 N_PAIRS = 8
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    """(exit status, stdout, stderr) of one command line."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(argv)
-        except SystemExit as exc:  # argparse
-            code = int(exc.code)
-    return code, out.getvalue(), err.getvalue()
 
 
 def one_line(err: str) -> str:
