@@ -71,8 +71,8 @@ def regulation_trace(cals: dict[str, StereoCalibration], path: Path) -> None:
         axes[0].plot(it, [s.fr_px for s in cal.regulation], "s--", label=f"{name}: fr (k-scaled)")
         eps = [abs(s.epsilon_px) for s in cal.regulation]
         axes[1].plot(it, eps, "o-", label=f"{name}: |fl-fr| px")
-        dk = [(s.k - 1) * 1e4 for s in cal.regulation]
-        axes[1].plot(it, dk, "x:", label=f"{name}: (k-1) x 1e4")
+        dk = [abs(s.k - 1) * 1e4 for s in cal.regulation]
+        axes[1].plot(it, dk, "x:", label=f"{name}: |k-1| x 1e4")
     axes[0].set_xlabel("calibration i")
     axes[0].set_ylabel("focal length (px)")
     axes[0].legend(fontsize=8)
@@ -122,10 +122,12 @@ def partial_by_area(studies: dict[str, dict[str, Any]], path: Path) -> None:
     """Fig. 13 analogue: error against distribution-area ratio with the exponential fits."""
     fig, ax = plt.subplots(figsize=(6.5, 4))
     x = np.linspace(0, 100, 200)
+    seen: list[float] = []
     for name, st in studies.items():
         for tag, label, style in _PARTIAL_KINDS:
             key = f"{tag}error_m"
             rows = [r for r in st["samples"] if np.isfinite(r[key])]
+            seen += [r[key] for r in rows]
             pts = ax.scatter(
                 [r["area_percent"] for r in rows],
                 [r[key] for r in rows],
@@ -152,6 +154,8 @@ def partial_by_area(studies: dict[str, dict[str, Any]], path: Path) -> None:
     ax.set_xlabel("distribution-area ratio x (%)")
     ax.set_ylabel("mean |height error| (m)")
     ax.set_yscale("log")
+    if seen:  # the data's range: an extrapolated fit must not squash the samples
+        ax.set_ylim(0.5 * min(seen), 2.0 * max(seen))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title("Partial calibration: error vs area (Fig. 13, Eq. 9)")

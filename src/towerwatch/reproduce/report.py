@@ -153,6 +153,17 @@ def _table3_md(r: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _by_n_tail(r: dict[str, Any], study: str, tag: str) -> str:
+    """Mean error of the largest pole counts of a study (the last third), formatted."""
+    vals = list(r["partial"][study][f"{tag}mean_error_by_poles_m"].values())
+    return f"{np.mean(vals[-max(1, len(vals) // 3) :]):.3f}"
+
+
+def _by_n_head(r: dict[str, Any], study: str) -> str:
+    vals = list(r["partial"][study]["mean_error_by_poles_m"].values())
+    return f"{vals[0]:.3f}"
+
+
 def render_markdown(r: dict[str, Any]) -> str:
     """The human-readable report: every table with the paper's figure beside ours."""
     t1, ar, t2, tg = r["table1"], r["area_ratio"], r["table2"], r["targets"]
@@ -332,6 +343,23 @@ def render_markdown(r: dict[str, Any]) -> str:
         "rates b rather than a. Calibrations our estimator refuses (ill-conditioned or "
         "degenerate pole layouts) count as the worst samples; the paper kept them and removed "
         "'singular solutions' only by the 10 % rule.",
+        "",
+        "Where we disagree with the paper: the planes method's two-point height barely "
+        "depends on the pole subset here. With exact obstacle pixels its error is "
+        f"{_by_n_tail(r, 'planes (paper)', 'calibration_')} m once 5 or more poles are "
+        "used: a length measured within one depth slice is insensitive to the calibration's "
+        "errors, which mostly scale depth. Its clicked-point error stays near "
+        f"{_by_n_tail(r, 'planes (paper)', '')} m, set by the click noise (the Euclidean "
+        "distance is biased upward by independent depth errors of the two end points). "
+        "The one-point height in GCS does depend on the calibration, and our resection "
+        "study shows the paper's trend: "
+        f"{_by_n_head(r, 'resection (ours)')} m with 3 poles down to "
+        f"{_by_n_tail(r, 'resection (ours)', '')} m with all of them. Its decay rate "
+        f"b = {r['partial']['resection (ours)']['fit']['b_per_percent']:.3f} per percent is "
+        f"{paper.EQ9['b'] / r['partial']['resection (ours)']['fit']['b_per_percent']:.0f} "
+        f"times slower than the paper's {paper.EQ9['b']}: the paper's "
+        "errors at small area were far larger (tens of centimetres to metres), which points "
+        "to ill-conditioned calibrations that an estimator with a conditioning check refuses.",
         "",
     ]
     for name, st in r["partial"].items():
