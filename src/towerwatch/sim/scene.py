@@ -28,6 +28,8 @@ class CameraSpec:
     roll_deg: float = 0.0
     dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
     dist_example: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    zoom: float = 3.0  # the dome's zoom factor at this pose (paper: Z003)
+    pan_zero_deg: float = 0.0  # the dome reports pan_device = pan_deg + pan_zero_deg (mod 360)
 
 
 @dataclass(frozen=True)
