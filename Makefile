@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint reproduce bench clean
+.PHONY: test lint reproduce bench clean system-deps
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,13 @@ reproduce: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_geometry.py --out docs/benchmarks.md
+
+# Debian packages the tests use: ffmpeg (ffprobe checks the simulated RTSP stream).
+system-deps:
+	@command -v ffprobe >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    apt-get update -qq && apt-get install -y -qq --no-install-recommends ffmpeg >/dev/null; \
+	  else echo "ffprobe missing: run 'sudo apt-get install ffmpeg' (tests that need it skip)"; fi; }
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache report build src/*.egg-info
