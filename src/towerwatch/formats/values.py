@@ -25,7 +25,7 @@ def parse_vector(
         try:
             out.append(float(v))
         except OverflowError:
-            raise InputError(f"{where}: {v} is too large") from None
+            raise InputError(f"{where}: {str(v)[:20]}... is too large") from None
     if not all(math.isfinite(v) for v in out):
         raise InputError(f"{where}: NaN or infinite value")
     return tuple(out)
@@ -51,7 +51,7 @@ def parse_positive(value: Any, where: str) -> float:
     try:
         v = float(value)
     except OverflowError:
-        raise InputError(f"{where}: {value} is too large") from None
+        raise InputError(f"{where}: {str(value)[:20]}... is too large") from None
     if not (math.isfinite(v) and v > 0):
         raise InputError(f"{where}: must be a positive number, got {v}")
     return v
