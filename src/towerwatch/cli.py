@@ -16,7 +16,7 @@ from typing import Any
 
 from towerwatch.geometry.errors import InputError
 
-COMMANDS = ("calibrate", "locate", "checkerboard", "reproduce")
+COMMANDS = ("calibrate", "locate", "checkerboard", "reproduce", "sim-cameras")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="towerwatch", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name in COMMANDS:
-        importlib.import_module(f"towerwatch.commands.{name}").register(sub)
+        importlib.import_module(f"towerwatch.commands.{name.replace('-', '_')}").register(sub)
     return parser
 
 

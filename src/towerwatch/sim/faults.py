@@ -37,5 +37,6 @@ class Faults:
     def snapshot(self) -> dict[str, Any]:
         """The switches as plain data."""
         with self._lock:
-            return {f.name: getattr(self, f.name) for f in fields(self)
-                    if not f.name.startswith("_")}
+            return {
+                f.name: getattr(self, f.name) for f in fields(self) if not f.name.startswith("_")
+            }

@@ -1,7 +1,9 @@
 """Scene description as plain data: cameras, calibration poles, obstacles, boards, conductors.
 
 A scene is loaded from JSON (`load_scene`); the same description drives synthetic observations
-(`sim.observe`) and, later, rendered images for the simulated cameras. Nothing here computes.
+(`sim.observe`) and the rendered images of the simulated cameras (`sim.render`): distant ridges
+and the look of ground, sky and poles (`Appearance`) matter only to the renderer. Colours are
+RGB, 0-255. Nothing here computes.
 """
 
 from __future__ import annotations
@@ -51,15 +53,29 @@ class CheckPole:
     marker_heights_m: tuple[float, ...] = (1.0, 4.0)
 
 
+OBSTACLE_KINDS = ("person", "box", "vehicle", "tree", "crane")
+
+
 @dataclass(frozen=True)
 class Obstacle:
-    """An upright object: foot point on the ground (GCS) and height (m)."""
+    """An upright object: foot point on the ground (GCS) and height (m); `kind` sets its look.
+
+    Kinds (see OBSTACLE_KINDS; others render as "box"): "person" and "box"/"vehicle" are
+    cuboids `width_m` across by `length_m` along `azimuth_deg` (0: as wide as long); "tree" is a
+    trunk with a round crown `width_m` across whose top is at `height_m`; "crane" is a tower
+    crane whose lattice mast `width_m` wide reaches `height_m`, with a jib `jib_m` long
+    (0: 0.9 x height) towards `azimuth_deg`. Azimuths turn clockwise from GCS +y seen from
+    above, like pan.
+    """
 
     name: str
     foot_gcs: tuple[float, float, float]
     height_m: float
     kind: str = "person"
     width_m: float = 0.5
+    length_m: float = 0.0
+    azimuth_deg: float = 0.0
+    jib_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -82,6 +98,47 @@ class ConductorSpec:
     A_gcs: tuple[float, float, float]
     B_gcs: tuple[float, float, float]
     sag_m: float
+    diameter_m: float = 0.03  # as rendered (a 220 kV conductor is 2.5-3.5 cm thick)
+
+
+@dataclass(frozen=True)
+class Ridge:
+    """Distant terrain: a hill crest standing in the vertical plane y = distance_m (GCS, m).
+
+    The crest height varies smoothly along x about `crest_m` by up to `relief_m`, with
+    features about `wavelength_m` long; its shape comes from `seed`. It hides everything behind
+    it, so a crest above the cameras' height closes the ground plane's horizon.
+    """
+
+    name: str
+    distance_m: float
+    crest_m: float
+    relief_m: float = 10.0
+    wavelength_m: float = 400.0
+    seed: int = 0
+    color_rgb: tuple[int, int, int] = (84, 104, 80)
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """How the renderer paints the site: textures, colours, light, optics and sensor noise."""
+
+    seed: int = 0  # ground and crown textures
+    texture_scale_m: float = 1.0  # multiplies every ground texture length
+    grass_rgb: tuple[int, int, int] = (98, 112, 64)
+    soil_rgb: tuple[int, int, int] = (132, 112, 84)
+    sky_horizon_rgb: tuple[int, int, int] = (206, 216, 226)
+    sky_zenith_rgb: tuple[int, int, int] = (104, 142, 200)
+    haze_m: float = 4000.0  # distance at which colours are 63 % the horizon sky's
+    sun_azimuth_deg: float = 140.0  # clockwise from GCS +y
+    sun_elevation_deg: float = 40.0
+    pole_radius_m: float = 0.03
+    pole_rgb: tuple[int, int, int] = (60, 40, 36)
+    marker_radius_m: float = 0.04  # white bands centred on the surveyed marker points
+    marker_band_m: float = 0.12
+    marker_rgb: tuple[int, int, int] = (246, 246, 246)
+    blur_px: float = 0.6  # Gaussian sigma of the lens's point spread, pixels
+    noise_sigma: float = 2.0  # sensor noise per channel, grey levels (per frame, with an rng)
 
 
 @dataclass(frozen=True)
@@ -98,12 +155,14 @@ class Scene:
     checkerboards: tuple[Checkerboard, ...] = ()
     conductors: tuple[ConductorSpec, ...] = ()
     partial_poles: tuple[str, ...] = ()
+    ridges: tuple[Ridge, ...] = ()
+    appearance: Appearance = Appearance()
     description: str = ""
     extras: dict[str, Any] = field(default_factory=dict)
 
 
-def _build(tp: Any, value: Any) -> Any:
-    """Turn parsed JSON into the annotated type (dataclasses, tuples), refusing unknown keys."""
+def build_dataclass(tp: Any, value: Any) -> Any:
+    """Parsed JSON as the annotated type (dataclasses, tuples); ValueError on unknown keys."""
     origin = get_origin(tp)
     if is_dataclass(tp) and isinstance(tp, type):
         if not isinstance(value, dict):
@@ -113,14 +172,14 @@ def _build(tp: Any, value: Any) -> Any:
         unknown = set(value) - known
         if unknown:
             raise ValueError(f"{tp.__name__}: unknown keys {sorted(unknown)}")
-        return tp(**{k: _build(hints[k], v) for k, v in value.items()})
+        return tp(**{k: build_dataclass(hints[k], v) for k, v in value.items()})
     if origin is tuple:
         args = get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_build(args[0], v) for v in value)
+            return tuple(build_dataclass(args[0], v) for v in value)
         if len(args) != len(value):
             raise ValueError(f"expected {len(args)} values, got {len(value)}")
-        return tuple(_build(a, v) for a, v in zip(args, value, strict=True))
+        return tuple(build_dataclass(a, v) for a, v in zip(args, value, strict=True))
     if tp is float:
         return float(value)
     if tp is int:
@@ -130,7 +189,7 @@ def _build(tp: Any, value: Any) -> Any:
 
 def scene_from_dict(data: dict[str, Any]) -> Scene:
     """A Scene from its JSON form; ValueError names an unknown or malformed key."""
-    scene: Scene = _build(Scene, data)
+    scene: Scene = build_dataclass(Scene, data)
     return scene
 
 

@@ -1,0 +1,339 @@
+"""Drift re-registration: the small rotation of a camera about its optical centre between frames.
+
+A dome that recalls a preset lands within about 0.1 deg of where it was calibrated. Between
+the calibration's reference frame and a current frame, static background then moves by the
+homography H = K R_delta K^-1 whatever its depth (a rotation about the optical centre has no
+parallax), where R_delta takes reference camera-frame coordinates to current ones:
+x_cam_cur = R_delta @ x_cam_ref (camera frame: x right, y down, z forward; pixels as OpenCV).
+
+`estimate_rotation` tracks textured corners of the reference frame into the current one
+(Shi-Tomasi corners, pyramidal Lucas-Kanade seeded by phase correlation, forward-backward
+check), undistorts them, finds the rotation most corners agree on by RANSAC over 2-point
+rotations (moving objects and swaying trees drop out), refines it by Gauss-Newton on the
+inliers' pixel residuals, and refuses, with a reason, when the answer cannot be trusted.
+`correct_extrinsics` applies R_delta to a calibrated camera. Images in, arrays out: no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from towerwatch.geometry.camera import Camera, normalized_from_pixels
+
+Array = NDArray[np.float64]
+Image = NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class RegistrationParams:
+    """Limits and tuning of `estimate_rotation`; the defaults suit 1920 x 1080 at f ~ 5000 px."""
+
+    max_angle_deg: float = 0.5  # a larger rotation means the camera moved, not preset drift
+    max_residual_px: float = 0.5  # RMS pixel residual of the inliers (0.03-0.3 when sound)
+    max_sigma_deg: float = 0.002  # 1-sigma of the worst-determined rotation component
+    min_inliers: int = 40
+    min_inlier_fraction: float = 0.3  # of the tracked corners
+    inlier_px: float = 1.5  # RANSAC and refinement inlier threshold, pixels
+    max_corners: int = 1500
+    min_corner_eig: float = 2e-3  # cv2.cornerMinEigenVal (block 7) a corner needs; sky is ~1e-4
+    min_distance_px: int = 12  # between selected corners
+    max_forward_backward_px: float = 0.5
+    window_px: int = 21  # Lucas-Kanade window side
+    pyramid_levels: int = 3
+    ransac_hypotheses: int = 300
+    seed: int = 0  # RANSAC sampling, so results are reproducible
+
+
+@dataclass(frozen=True)
+class Registration:
+    """Result of `estimate_rotation`: x_cam_cur = R_delta @ x_cam_ref when `ok`.
+
+    When not `ok`, `reason` says why; `R_delta` and `angle_deg` then hold the best estimate
+    there was (identity and nan when there was none).
+    """
+
+    ok: bool
+    reason: str
+    R_delta: Array
+    angle_deg: float
+    residual_px: float  # RMS over inliers of |observed - predicted| pixel distance
+    inliers: int
+    tracked: int  # corners tracked both ways
+    sigma_deg: float  # 1-sigma of the worst-determined rotation component
+
+
+def rotation_homography(K: Array, R_delta: Array) -> Array:
+    """Homography H = K R_delta K^-1 mapping ideal reference pixels to ideal current pixels.
+
+    >>> K = np.array([[1000.0, 0, 500], [0, 1000, 400], [0, 0, 1]])
+    >>> rotation_homography(K, np.eye(3)).tolist() == np.eye(3).tolist()
+    True
+    """
+    H: Array = K @ R_delta @ np.linalg.inv(K)
+    return H
+
+
+def rotation_angle_deg(R: Array) -> float:
+    """Angle in degrees of a rotation matrix.
+
+    >>> round(rotation_angle_deg(np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])), 9)
+    90.0
+    """
+    c = (float(np.trace(R)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def correct_extrinsics(camera: Camera, R_delta: Array) -> Camera:
+    """The camera after rotating about its optical centre: R' = R_delta R, t' = R_delta t (GCS).
+
+    >>> cam = Camera(K=np.eye(3), t=np.array([0.0, 0.0, 5.0]))
+    >>> turned = correct_extrinsics(cam, np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]))
+    >>> np.allclose(turned.center_gcs, cam.center_gcs)
+    True
+    """
+    R_delta = np.asarray(R_delta, dtype=np.float64)
+    return camera.with_pose(R_delta @ camera.R, R_delta @ camera.t)
+
+
+def _gray(image: NDArray[np.generic], what: str) -> Image:
+    """An 8-bit single-channel view of an image (BGR or gray; floats are clipped to 0..255)."""
+    arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] in (3, 4):
+        arr = cv2.cvtColor(
+            arr.astype(np.uint8) if arr.dtype != np.uint8 else arr,
+            cv2.COLOR_BGR2GRAY if arr.shape[2] == 3 else cv2.COLOR_BGRA2GRAY,
+        )
+    if arr.ndim != 2:
+        raise ValueError(f"{what}: expected a gray or BGR image, got shape {arr.shape}")
+    if arr.dtype != np.uint8:
+        arr = np.clip(np.nan_to_num(arr.astype(np.float64)), 0, 255).astype(np.uint8)
+    out: Image = np.ascontiguousarray(arr)
+    return out
+
+
+def _refusal(
+    reason: str,
+    R: Array | None = None,
+    residual_px: float = math.nan,
+    inliers: int = 0,
+    tracked: int = 0,
+    sigma_deg: float = math.nan,
+) -> Registration:
+    R_out = np.eye(3) if R is None else R
+    angle = math.nan if R is None else rotation_angle_deg(R)
+    return Registration(False, reason, R_out, angle, residual_px, inliers, tracked, sigma_deg)
+
+
+def _coarse_shift(ref: Image, cur: Image) -> tuple[float, float]:
+    """Whole-image shift (du, dv) of `cur` against `ref` in pixels, by phase correlation."""
+    scale = 4
+    a = cv2.resize(ref, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA)
+    b = cv2.resize(cur, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA)
+    window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
+    (du, dv), _ = cv2.phaseCorrelate(a.astype(np.float32), b.astype(np.float32), window)
+    return float(du) * scale, float(dv) * scale
+
+
+def _track(
+    ref: Image, cur: Image, mask: Image | None, params: RegistrationParams
+) -> tuple[Array, Array, int]:
+    """(reference pixels, current pixels, corners found) of corners tracked both ways."""
+    eig = cv2.cornerMinEigenVal(ref, 7, ksize=3)
+    usable = (eig > params.min_corner_eig).astype(np.uint8)
+    if mask is not None:
+        usable &= (mask > 0).astype(np.uint8)
+    found = cv2.goodFeaturesToTrack(
+        ref, params.max_corners, 1e-4, params.min_distance_px, mask=usable, blockSize=7
+    )
+    if found is None:
+        return np.zeros((0, 2)), np.zeros((0, 2)), 0
+    p_ref = found.reshape(-1, 1, 2).astype(np.float32)
+    du, dv = _coarse_shift(ref, cur)
+    guess = p_ref + np.array([du, dv], dtype=np.float32)
+    win = (params.window_px, params.window_px)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 0.003)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    levels = params.pyramid_levels
+    p_cur, st1, _ = cv2.calcOpticalFlowPyrLK(
+        ref, cur, p_ref, guess.copy(), winSize=win, maxLevel=levels, criteria=crit, flags=flags
+    )
+    p_back, st2, _ = cv2.calcOpticalFlowPyrLK(
+        cur, ref, p_cur, p_ref.copy(), winSize=win, maxLevel=levels, criteria=crit, flags=flags
+    )
+    p_cur, p_back = np.asarray(p_cur), np.asarray(p_back)
+    fb = np.linalg.norm((p_back - p_ref).reshape(-1, 2), axis=1)
+    h, w = ref.shape
+    inside = np.all((p_cur.reshape(-1, 2) >= 0) & (p_cur.reshape(-1, 2) <= [w - 1, h - 1]), axis=1)
+    good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < params.max_forward_backward_px)
+    good &= inside
+    return (
+        p_ref.reshape(-1, 2)[good].astype(np.float64),
+        p_cur.reshape(-1, 2)[good].astype(np.float64),
+        int(len(p_ref)),
+    )
+
+
+def _kabsch(a: Array, b: Array) -> Array:
+    """Rotations R (..., 3, 3) minimizing sum |R a_i - b_i|^2 over unit vectors (..., N, 3)."""
+    Hm = np.swapaxes(a, -1, -2) @ b  # sum a_i b_i^T
+    U, _, Vt = np.linalg.svd(Hm)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.zeros(Hm.shape)
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    R: Array = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    return R
+
+
+def _predict(K: Array, R: Array, b_ref: Array) -> Array:
+    """Ideal pixels (..., N, 2) of rotated reference bearings (N, 3) for rotations (..., 3, 3)."""
+    q = b_ref @ np.swapaxes(R, -1, -2)
+    x, y = q[..., 0] / q[..., 2], q[..., 1] / q[..., 2]
+    return np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
+
+
+def _refine(
+    K: Array, R: Array, b_ref: Array, uv_cur: Array, iterations: int = 4
+) -> tuple[Array, Array]:
+    """Gauss-Newton on pixel residuals over a small rotation of the current camera.
+
+    Returns the refined R and the normal matrix J^T J (px^2 per rad^2) at the solution.
+    """
+    JtJ = np.eye(3)
+    for _ in range(iterations):
+        q = b_ref @ R.T
+        x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        r = (uv_cur - _predict(K, R, b_ref)).ravel()
+        f = K[0, 0]
+        J = np.empty((2 * len(x), 3))
+        J[0::2] = f * np.column_stack([-x * y, 1 + x * x, -y])
+        J[1::2] = f * np.column_stack([-(1 + y * y), x * y, x])
+        JtJ = J.T @ J
+        omega = np.linalg.solve(JtJ, J.T @ r)
+        dR, _ = cv2.Rodrigues(omega.reshape(3, 1))
+        R = np.asarray(dR, dtype=np.float64) @ R
+        if float(np.linalg.norm(omega)) < 1e-12:
+            break
+    return R, JtJ
+
+
+def estimate_rotation(
+    reference: NDArray[np.generic],
+    current: NDArray[np.generic],
+    K: Array,
+    dist: Array | None = None,
+    mask: NDArray[np.generic] | None = None,
+    params: RegistrationParams | None = None,
+) -> Registration:
+    """Rotation R_delta (x_cam_cur = R_delta x_cam_ref) between two frames of one camera.
+
+    `K` and `dist` are the camera's intrinsics (pixels; OpenCV's 5 coefficients); `mask`
+    (same size, nonzero = usable) marks static background in the reference frame.
+    """
+    p = params if params is not None else RegistrationParams()
+    ref, cur = _gray(reference, "reference"), _gray(current, "current")
+    if ref.shape != cur.shape:
+        raise ValueError(f"frames differ in size: {ref.shape} and {cur.shape}")
+    m = None
+    if mask is not None:
+        m = _gray(
+            np.asarray(mask).astype(np.uint8) * 255 if np.asarray(mask).dtype == bool else mask,
+            "mask",
+        )
+        if m.shape != ref.shape:
+            raise ValueError(f"mask is {m.shape}, frames are {ref.shape}")
+    K = np.asarray(K, dtype=np.float64)
+    cam = Camera(K, np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64))
+    uv_ref, uv_cur, found = _track(ref, cur, m, p)
+    if found < p.min_inliers:
+        return _refusal(
+            f"featureless frame: {found} textured corners in the reference "
+            f"(need {p.min_inliers}); sky only, blank or out of focus?"
+        )
+    if len(uv_ref) < p.min_inliers:
+        return _refusal(
+            f"only {len(uv_ref)} of {found} corners could be tracked into the "
+            f"current frame (need {p.min_inliers}): the view changed",
+            tracked=len(uv_ref),
+        )
+    xn_ref = normalized_from_pixels(cam, uv_ref)
+    xn_cur = normalized_from_pixels(cam, uv_cur)
+    b_ref = np.column_stack([xn_ref, np.ones(len(xn_ref))])
+    b_ref /= np.linalg.norm(b_ref, axis=1, keepdims=True)
+    b_cur = np.column_stack([xn_cur, np.ones(len(xn_cur))])
+    b_cur /= np.linalg.norm(b_cur, axis=1, keepdims=True)
+    ideal_cur = np.column_stack(
+        [
+            K[0, 0] * xn_cur[:, 0] + K[0, 1] * xn_cur[:, 1] + K[0, 2],
+            K[1, 1] * xn_cur[:, 1] + K[1, 2],
+        ]
+    )
+    n = len(b_ref)
+    rng = np.random.default_rng(p.seed)
+    pairs = rng.integers(0, n, size=(p.ransac_hypotheses, 2))
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    hyps = _kabsch(b_ref[pairs], b_cur[pairs])
+    err = np.linalg.norm(_predict(K, hyps, b_ref) - ideal_cur, axis=-1)  # (hyps, n)
+    counts = (err < p.inlier_px).sum(axis=1)
+    R = hyps[int(np.argmax(counts))]
+    inl = err[int(np.argmax(counts))] < p.inlier_px
+    JtJ = np.eye(3)
+    for _ in range(3):
+        if inl.sum() < 3:
+            break
+        R, JtJ = _refine(K, R, b_ref[inl], ideal_cur[inl])
+        inl = np.linalg.norm(_predict(K, R, b_ref) - ideal_cur, axis=1) < p.inlier_px
+    n_in = int(inl.sum())
+    res = np.linalg.norm(_predict(K, R, b_ref[inl]) - ideal_cur[inl], axis=1)
+    residual = float(np.sqrt(np.mean(res**2))) if n_in else math.nan
+    sigma_px = residual / math.sqrt(2.0) if n_in else math.nan  # per axis
+    try:
+        cov = np.linalg.inv(JtJ) * sigma_px**2
+        sigma_deg = math.degrees(math.sqrt(float(np.max(np.linalg.eigvalsh(cov)))))
+    except np.linalg.LinAlgError:
+        sigma_deg = math.inf
+    angle = rotation_angle_deg(R)
+    partial = {
+        "R": R,
+        "residual_px": residual,
+        "inliers": n_in,
+        "tracked": n,
+        "sigma_deg": sigma_deg,
+    }
+    if n_in < p.min_inliers:
+        return _refusal(
+            f"only {n_in} of {n} tracked corners agree on one rotation "
+            f"(need {p.min_inliers}): the view changed",
+            **partial,
+        )
+    if n_in < p.min_inlier_fraction * n:
+        return _refusal(
+            f"only {n_in} of {n} tracked corners ({100 * n_in / n:.0f} %) agree on "
+            f"one rotation: much of the scene moved",
+            **partial,
+        )
+    if residual > p.max_residual_px:
+        return _refusal(
+            f"residual {residual:.2f} px exceeds {p.max_residual_px} px: not a "
+            f"rotation about the optical centre",
+            **partial,
+        )
+    if sigma_deg > p.max_sigma_deg:
+        return _refusal(
+            f"rotation poorly determined (1-sigma {sigma_deg:.4f} deg > "
+            f"{p.max_sigma_deg} deg): inliers too few or bunched",
+            **partial,
+        )
+    if angle > p.max_angle_deg:
+        return _refusal(
+            f"camera moved: rotation {angle:.3f} deg exceeds the "
+            f"{p.max_angle_deg} deg a preset recall may drift",
+            **partial,
+        )
+    return Registration(True, "ok", R, angle, residual, n_in, n, sigma_deg)

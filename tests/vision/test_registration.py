@@ -1,0 +1,253 @@
+"""Drift re-registration on rendered frames of the demo scene with known PTZ offsets."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from towerwatch.devices.base import PTZPosition
+from towerwatch.geometry.camera import Camera, project
+from towerwatch.geometry.ptz import angle_between_rotations_deg
+from towerwatch.sim.observe import pole_markers
+from towerwatch.sim.optics import camera_at, preset_position
+from towerwatch.sim.render import Renderer
+from towerwatch.sim.scene import CameraSpec, Scene, load_scene
+from towerwatch.vision.registration import (
+    RegistrationParams,
+    correct_extrinsics,
+    estimate_rotation,
+    rotation_homography,
+)
+
+Image = NDArray[np.uint8]
+TOLERANCE_DEG = 0.005  # the target: 0.5 px at f = 5200 px
+
+
+@pytest.fixture(scope="module")
+def demo() -> Scene:
+    return load_scene("demo")
+
+
+@pytest.fixture(scope="module")
+def renderer(demo: Scene) -> Renderer:
+    return Renderer(demo)
+
+
+@pytest.fixture(scope="module")
+def spec(demo: Scene) -> CameraSpec:
+    return demo.left
+
+
+def _offset(spec: CameraSpec, dpan_deg: float, dtilt_deg: float) -> Camera:
+    home = preset_position(spec)
+    return camera_at(
+        spec, PTZPosition(home.pan_deg + dpan_deg, home.tilt_deg + dtilt_deg, home.zoom)
+    )
+
+
+@pytest.fixture(scope="module")
+def reference(renderer: Renderer, spec: CameraSpec) -> tuple[Camera, Image]:
+    cam = _offset(spec, 0.0, 0.0)
+    return cam, renderer.render(cam, np.random.default_rng(100))
+
+
+def _true_delta(ref: Camera, cur: Camera) -> NDArray[np.float64]:
+    R: NDArray[np.float64] = cur.R @ ref.R.T  # x_cam_cur = R x_cam_ref (same optical centre)
+    return R
+
+
+@pytest.mark.parametrize(
+    ("dpan_deg", "dtilt_deg"),
+    [(0.1, 0.0), (0.0, -0.1), (-0.07, 0.07), (0.02, 0.0), (0.0, 0.02), (0.2, -0.15)],
+)
+def test_known_pan_tilt_offsets_are_recovered(
+    renderer: Renderer,
+    spec: CameraSpec,
+    reference: tuple[Camera, Image],
+    dpan_deg: float,
+    dtilt_deg: float,
+) -> None:
+    ref_cam, ref_img = reference
+    cur_cam = _offset(spec, dpan_deg, dtilt_deg)
+    cur = renderer.render(cur_cam, np.random.default_rng(1))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    assert reg.ok, reg.reason
+    truth = _true_delta(ref_cam, cur_cam)
+    assert angle_between_rotations_deg(reg.R_delta, truth) < TOLERANCE_DEG
+    assert reg.angle_deg == pytest.approx(math.hypot(dpan_deg, dtilt_deg), abs=2e-3)
+    assert reg.residual_px < 0.3 and reg.inliers > 300 and reg.sigma_deg < 5e-4
+
+
+def test_corrected_camera_projects_like_the_moved_one(
+    renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image], demo: Scene
+) -> None:
+    ref_cam, ref_img = reference
+    cur_cam = _offset(spec, 0.1, 0.05)
+    cur = renderer.render(cur_cam, np.random.default_rng(2))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    fixed = correct_extrinsics(ref_cam, reg.R_delta)
+    X = np.array([m[2] for m in pole_markers(demo)])
+    before = np.linalg.norm(project(ref_cam, X) - project(cur_cam, X), axis=1)
+    after = np.linalg.norm(project(fixed, X) - project(cur_cam, X), axis=1)
+    assert before.min() > 9.0  # 0.11 deg of drift: about 10 px
+    assert after.max() < 0.5
+    assert np.allclose(fixed.center_gcs, ref_cam.center_gcs)
+
+
+def test_lens_distortion_is_taken_into_account(renderer: Renderer, spec: CameraSpec) -> None:
+    ref_cam = camera_at(spec, preset_position(spec), distortion=True)
+    home = preset_position(spec)
+    cur_cam = camera_at(
+        spec, PTZPosition(home.pan_deg - 0.1, home.tilt_deg + 0.04, home.zoom), distortion=True
+    )
+    ref = renderer.render(ref_cam, np.random.default_rng(3))
+    cur = renderer.render(cur_cam, np.random.default_rng(4))
+    reg = estimate_rotation(ref, cur, ref_cam.K, ref_cam.dist)
+    assert reg.ok, reg.reason
+    assert angle_between_rotations_deg(reg.R_delta, _true_delta(ref_cam, cur_cam)) < TOLERANCE_DEG
+    ignored = estimate_rotation(ref, cur, ref_cam.K)  # pretending there is no distortion
+    assert angle_between_rotations_deg(ignored.R_delta, _true_delta(ref_cam, cur_cam)) > (
+        angle_between_rotations_deg(reg.R_delta, _true_delta(ref_cam, cur_cam))
+    )
+
+
+def test_heavy_noise_and_jpeg_artefacts(
+    renderer: Renderer, spec: CameraSpec, demo: Scene, reference: tuple[Camera, Image]
+) -> None:
+    ref_cam, _ = reference
+    noisy = renderer.with_scene(
+        dataclasses.replace(demo, appearance=dataclasses.replace(demo.appearance, noise_sigma=8.0))
+    )
+    cur_cam = _offset(spec, -0.1, 0.0)
+
+    def jpeg(img: Image) -> Image:
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 60])
+        assert ok
+        out: Image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return out
+
+    ref = jpeg(noisy.render(ref_cam, np.random.default_rng(5)))
+    cur = jpeg(noisy.render(cur_cam, np.random.default_rng(6)))
+    reg = estimate_rotation(ref, cur, ref_cam.K, ref_cam.dist)
+    assert reg.ok, reg.reason
+    assert angle_between_rotations_deg(reg.R_delta, _true_delta(ref_cam, cur_cam)) < TOLERANCE_DEG
+
+
+def test_a_crane_moving_in_the_view_does_not_bias_it(
+    renderer: Renderer, spec: CameraSpec, demo: Scene, reference: tuple[Camera, Image]
+) -> None:
+    ref_cam, ref_img = reference
+    crane = next(o for o in demo.obstacles if o.kind == "crane")
+    moved = dataclasses.replace(crane, foot_gcs=(-12.0, 240.0, 0.0), azimuth_deg=120.0)
+    scene = dataclasses.replace(
+        demo, obstacles=(*(o for o in demo.obstacles if o is not crane), moved)
+    )
+    cur_cam = _offset(spec, 0.08, 0.03)
+    cur = renderer.with_scene(scene).render(cur_cam, np.random.default_rng(7))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    assert reg.ok, reg.reason
+    assert angle_between_rotations_deg(reg.R_delta, _true_delta(ref_cam, cur_cam)) < TOLERANCE_DEG
+    assert reg.inliers < reg.tracked  # the crane's corners were outliers
+
+
+def test_a_large_unknown_change_is_refused_with_its_size(
+    renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image]
+) -> None:
+    ref_cam, ref_img = reference
+    cur = renderer.render(_offset(spec, 2.0, -0.5), np.random.default_rng(8))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    assert not reg.ok
+    assert "camera moved" in reg.reason
+    assert reg.angle_deg == pytest.approx(math.hypot(2.0, 0.5), abs=0.05)
+
+
+def test_another_view_altogether_is_refused(
+    renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image]
+) -> None:
+    ref_cam, ref_img = reference
+    cur = renderer.render(_offset(spec, 35.0, 2.0), np.random.default_rng(9))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    assert not reg.ok and "view changed" in reg.reason
+
+
+def test_a_displaced_camera_is_not_mistaken_for_a_rotation(
+    renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image]
+) -> None:
+    """A camera that moved 1 m sees parallax between near poles and far hills: no single
+    rotation explains it."""
+    ref_cam, ref_img = reference
+    shifted = dataclasses.replace(
+        spec, position_gcs=(spec.position_gcs[0] + 1.0, *spec.position_gcs[1:])
+    )
+    cur = renderer.render(camera_at(shifted, preset_position(shifted)), np.random.default_rng(10))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    assert not reg.ok and reg.reason
+
+
+def test_blank_frames_are_refused_as_featureless(reference: tuple[Camera, Image]) -> None:
+    ref_cam, ref_img = reference
+    rng = np.random.default_rng(11)
+    blank = np.clip(128 + rng.normal(0, 2, ref_img.shape), 0, 255).astype(np.uint8)
+    reg = estimate_rotation(blank, blank.copy(), ref_cam.K)
+    assert not reg.ok and "featureless" in reg.reason
+    assert np.array_equal(reg.R_delta, np.eye(3)) and math.isnan(reg.angle_deg)
+    reg = estimate_rotation(ref_img, blank, ref_cam.K)  # the current frame went blank
+    assert not reg.ok and "tracked" in reg.reason
+
+
+def test_sky_only_frame(renderer: Renderer, spec: CameraSpec) -> None:
+    """Degenerate case: the dome looks up into a textureless sky."""
+    home = preset_position(spec)
+    up = camera_at(spec, PTZPosition((home.pan_deg + 90.0) % 360.0, -30.0, home.zoom))
+    up2 = camera_at(spec, PTZPosition((home.pan_deg + 90.05) % 360.0, -30.0, home.zoom))
+    a = renderer.render(up, np.random.default_rng(12))
+    assert a.std(axis=(0, 1)).max() < 8.0  # nothing but sky
+    reg = estimate_rotation(a, renderer.render(up2, np.random.default_rng(13)), up.K)
+    assert not reg.ok and "featureless" in reg.reason
+
+
+def test_a_mask_restricts_registration_to_static_background(
+    renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image]
+) -> None:
+    ref_cam, ref_img = reference
+    cur_cam = _offset(spec, 0.05, 0.05)
+    cur = renderer.render(cur_cam, np.random.default_rng(14))
+    lower = np.zeros(ref_img.shape[:2], dtype=bool)
+    lower[600:] = True  # the ground in front only
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, mask=lower)
+    assert reg.ok, reg.reason
+    assert angle_between_rotations_deg(reg.R_delta, _true_delta(ref_cam, cur_cam)) < TOLERANCE_DEG
+    speck = np.zeros(ref_img.shape[:2], dtype=bool)
+    speck[700:760, 900:960] = True  # one small patch: too few corners, too bunched
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, mask=speck)
+    assert not reg.ok and reg.reason
+
+
+def test_limits_are_configurable(
+    renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image]
+) -> None:
+    ref_cam, ref_img = reference
+    cur = renderer.render(_offset(spec, 0.2, 0.0), np.random.default_rng(15))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, params=RegistrationParams(max_angle_deg=0.1))
+    assert not reg.ok and "0.200 deg exceeds" in reg.reason
+
+
+def test_frames_of_different_sizes_are_an_error(reference: tuple[Camera, Image]) -> None:
+    ref_cam, ref_img = reference
+    with pytest.raises(ValueError, match="size"):
+        estimate_rotation(ref_img, ref_img[:, :-2], ref_cam.K)
+
+
+def test_rotation_homography_maps_pixels_like_the_cameras() -> None:
+    spec = load_scene("demo").left
+    ref = camera_at(spec, preset_position(spec))
+    cur = _offset(spec, 0.3, -0.2)
+    X = np.array([[5.0, 120.0, 0.0], [-20.0, 300.0, 10.0], [0.0, 1500.0, 40.0]])
+    H = rotation_homography(ref.K, _true_delta(ref, cur))
+    p = np.column_stack([project(ref, X), np.ones(3)]) @ H.T
+    assert np.allclose(p[:, :2] / p[:, 2:], project(cur, X), atol=1e-6)
