@@ -10,15 +10,13 @@ with 1920x1080 textured, noisy frames. Prints a Markdown section on stdout; prog
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
+from machine import machine
 
 from towerwatch.capture.errors import CaptureError
 from towerwatch.capture.pair import PairGrabber
@@ -28,22 +26,6 @@ from towerwatch.sim.rtp_jpeg import encode_jpeg, parse_baseline_jpeg, rtp_payloa
 from towerwatch.sim.rtsp_server import RtspServer
 
 W, H = 1920, 1080
-
-
-def machine() -> str:
-    """One line describing this machine."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (
-        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-        f"numpy {np.__version__}, OpenCV {cv2.__version__}"
-    )
 
 
 def log(msg: str) -> None:

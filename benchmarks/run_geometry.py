@@ -10,14 +10,13 @@ so the ratio holds across machines.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from machine import machine
 
 from towerwatch.geometry.resection import calibrate_resection
 from towerwatch.reproduce.experiments import rng_for, target_statistics
@@ -32,22 +31,6 @@ def _timed(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times)
-
-
-def machine() -> str:
-    """One line describing this machine."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (
-        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-        f"numpy {np.__version__}, OpenCV {cv2.__version__}"
-    )
 
 
 def main() -> None:

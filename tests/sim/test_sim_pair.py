@@ -153,3 +153,17 @@ def test_sim_cameras_command_prints_the_ready_line_and_stops_on_sigterm() -> Non
         finally:
             if proc.poll() is None:
                 proc.kill()
+
+
+def test_isapi_snapshot_fallback_reads_the_rendered_view(pair: SimulatedPair) -> None:
+    from towerwatch.capture.snapshot_reader import SnapshotReader
+
+    ends = pair.ready_line()["cameras"]["left"]
+    with IsapiCamera("left", ends["isapi"], ends["username"], ends["password"]) as isapi:
+        reader = SnapshotReader("left", isapi, period_s=0.2).start()
+        try:
+            frame = reader.wait_frame(timeout_s=10)
+        finally:
+            reader.stop()
+    assert frame is not None and frame.image.shape == (1080, 1920, 3)
+    assert float(np.std(frame.image)) > 10
