@@ -1,6 +1,6 @@
 """Measurement-core benchmarks: accuracy over many seeds and calibration speed.
 
-    .venv/bin/python benchmarks/run_geometry.py --seeds 100 --out docs/benchmarks.md
+    .venv/bin/python benchmarks/run_geometry.py --seeds 100   # prints a Markdown section
 
 Accuracy figures are medians over seeds on the simulated paper scene; speed is the median of
 repeated runs, with a bare `cv2.calibrateCamera` call on the same markers timed in the same run,
@@ -37,7 +37,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=15)
-    ap.add_argument("--out", default="docs/benchmarks.md")
+    ap.add_argument("--out", default=None, help="also write the section to this file")
     args = ap.parse_args()
     scene = load_scene("paper")
     acc = target_statistics(scene, range(1000, 1000 + args.seeds))
@@ -60,12 +60,12 @@ def main() -> None:
         args.repeats,
     )
     m, p90 = acc["median"], acc["p90"]
-    text = f"""# Benchmarks
+    text = f"""## Measurement core (issue 2)
 
 Machine: {machine()}.
 Command: `.venv/bin/python benchmarks/run_geometry.py --seeds {args.seeds}`.
 
-## Measurement accuracy (paper scene, resection, {acc["seeds"]} seeds; median and 90th percentile)
+### Measurement accuracy (paper scene, resection, {acc["seeds"]} seeds; median and 90th percentile)
 
 Each seed draws a new 100-marker survey with 0.5 px click noise and new obstacle clicks.
 
@@ -79,7 +79,7 @@ Each seed draws a new 100-marker survey with 0.5 px click noise and new obstacle
 | 3 m pole height error (vertical line) | {m["pole_error_m"]:.4f} m | {p90["pole_error_m"]:.4f} m | <= 0.03 m |
 | true value within +/- 1 sigma | {100 * acc["coverage_1sigma"]:.1f} % of {acc["coverage_points"]} | | 60-75 % |
 
-## Calibration speed (median of {args.repeats} runs)
+### Calibration speed (median of {args.repeats} runs)
 
 | call | median s | ratio |
 |---|---|---|
@@ -88,8 +88,9 @@ Each seed draws a new 100-marker survey with 0.5 px click noise and new obstacle
 
 Target: a 100-point calibration in <= 1 s.
 """
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
     print(text)
 
 
