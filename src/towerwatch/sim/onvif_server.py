@@ -26,28 +26,27 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from xml.sax.saxutils import escape, quoteattr
 
 from towerwatch.devices import onvif_spaces as spaces
-from towerwatch.devices.base import DeviceInfo, PTZPosition
+from towerwatch.devices.base import DeviceInfo
+from towerwatch.sim import onvif_templates as tpl
 from towerwatch.sim.faults import Faults
+from towerwatch.sim.onvif_templates import DEVICE_NS as DEVICE_NS
+from towerwatch.sim.onvif_templates import DEVICE_PATH as DEVICE_PATH
+from towerwatch.sim.onvif_templates import MEDIA_NS as MEDIA_NS
+from towerwatch.sim.onvif_templates import MEDIA_PATH as MEDIA_PATH
+from towerwatch.sim.onvif_templates import PROFILE_TOKEN as PROFILE_TOKEN
+from towerwatch.sim.onvif_templates import PTZ_NS as PTZ_NS
+from towerwatch.sim.onvif_templates import PTZ_PATH as PTZ_PATH
+from towerwatch.sim.onvif_templates import SOAP12_NS as SOAP12_NS
 from towerwatch.sim.ptz_model import SimulatedPTZ
 
 logger = logging.getLogger(__name__)
 
-SOAP12_NS = "http://www.w3.org/2003/05/soap-envelope"
 WSSE_NS = "http://docs.oasis-open.org/wss/2004/01/oasis-200401-wss-wssecurity-secext-1.0.xsd"
 WSU_NS = "http://docs.oasis-open.org/wss/2004/01/oasis-200401-wss-wssecurity-utility-1.0.xsd"
 DIGEST_TYPE_SUFFIX = "#PasswordDigest"
-DEVICE_NS = "http://www.onvif.org/ver10/device/wsdl"
-MEDIA_NS = "http://www.onvif.org/ver10/media/wsdl"
-PTZ_NS = "http://www.onvif.org/ver20/ptz/wsdl"
-
-DEVICE_PATH = "/onvif/device_service"
-MEDIA_PATH = "/onvif/Media"
-PTZ_PATH = "/onvif/PTZ"
 SNAPSHOT_PATH = "/onvif-http/snapshot"
-PROFILE_TOKEN = "Profile_1"
 MAX_BODY_BYTES = 1 << 20
 ZULU_CREATED = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d{1,9})?Z$")
 
@@ -58,33 +57,6 @@ DEFAULT_DEVICE_INFO = DeviceInfo(
     serial="DS-2DE4220IW-D20170823AAWR123456789",
     hardware_id="88",
 )
-
-# Hikvision's envelope opening, namespace list as in the GetProfiles capture.
-_NAMESPACES = {
-    "env": SOAP12_NS,
-    "soapenc": "http://www.w3.org/2003/05/soap-encoding",
-    "xsi": "http://www.w3.org/2001/XMLSchema-instance",
-    "xs": "http://www.w3.org/2001/XMLSchema",
-    "tt": "http://www.onvif.org/ver10/schema",
-    "tds": DEVICE_NS,
-    "trt": MEDIA_NS,
-    "timg": "http://www.onvif.org/ver20/imaging/wsdl",
-    "tev": "http://www.onvif.org/ver10/events/wsdl",
-    "tptz": PTZ_NS,
-    "tan": "http://www.onvif.org/ver20/analytics/wsdl",
-    "ter": "http://www.onvif.org/ver10/error",
-    "tns1": "http://www.onvif.org/ver10/topics",
-    "tnshik": "http://www.hikvision.com/2011/event/topics",
-    "hikwsd": "http://www.onvifext.com/onvif/ext/ver10/wsdl",
-    "hikxsd": "http://www.onvifext.com/onvif/ext/ver10/schema",
-    "tr2": "http://www.onvif.org/ver20/media/wsdl",
-}
-_ENVELOPE_OPEN = (
-    '<?xml version="1.0" encoding="UTF-8"?>\n<env:Envelope '
-    + " ".join(f'xmlns:{p}="{u}"' for p, u in _NAMESPACES.items())
-    + "><env:Body>"
-)
-_ENVELOPE_CLOSE = "</env:Body>\n</env:Envelope>\n"
 
 
 class SoapFault(Exception):
@@ -99,14 +71,7 @@ class SoapFault(Exception):
 
     def xml(self) -> str:
         """The fault as a complete envelope."""
-        inner = ""
-        for sub in reversed(self.subcodes):
-            inner = f"<env:Subcode><env:Value>{sub}</env:Value>{inner}</env:Subcode>"
-        return (
-            f"{_ENVELOPE_OPEN}<env:Fault><env:Code><env:Value>{self.code}</env:Value>{inner}"
-            f'</env:Code><env:Reason><env:Text xml:lang="en">{escape(self.reason)}</env:Text>'
-            f"</env:Reason></env:Fault>{_ENVELOPE_CLOSE}"
-        )
+        return tpl.fault(self.code, self.subcodes, self.reason)
 
 
 def not_authorized(reason: str) -> SoapFault:
@@ -200,10 +165,6 @@ def _parse_zulu(created: str) -> datetime:
 
 def _local(tag: str) -> str:
     return tag.rsplit("}", 1)[-1]
-
-
-def _f6(v: float) -> str:
-    return f"{v:.6f}"
 
 
 class OnvifServer:
@@ -363,130 +324,53 @@ class OnvifServer:
         if self.malformed == "truncated":
             return answer[: len(answer) // 2]
         if self.malformed == "hollow":
-            start = answer.index("<", len(_ENVELOPE_OPEN))
+            start = answer.index("<", len(tpl.ENVELOPE_OPEN))
             tag = answer[start + 1 : answer.index(">", start)].split()[0]
-            return f"{_ENVELOPE_OPEN}<{tag}></{tag}>{_ENVELOPE_CLOSE}"
+            return f"{tpl.ENVELOPE_OPEN}<{tag}></{tag}>{tpl.ENVELOPE_CLOSE}"
         return answer
 
     # --- device service -------------------------------------------------------------------
 
     def _get_system_date_and_time(self, _request: ET.Element) -> str:
-        now = self.camera_now()
-
-        def stamp(tag: str) -> str:
-            return (
-                f"<tt:{tag}><tt:Time><tt:Hour>{now.hour}</tt:Hour>\n<tt:Minute>{now.minute}"
-                f"</tt:Minute>\n<tt:Second>{now.second}</tt:Second>\n</tt:Time>\n<tt:Date>"
-                f"<tt:Year>{now.year}</tt:Year>\n<tt:Month>{now.month}</tt:Month>\n<tt:Day>"
-                f"{now.day}</tt:Day>\n</tt:Date>\n</tt:{tag}>\n"
-            )
-
-        return _envelope(
-            "<tds:GetSystemDateAndTimeResponse><tds:SystemDateAndTime>"
-            "<tt:DateTimeType>Manual</tt:DateTimeType>\n"
-            "<tt:DaylightSavings>false</tt:DaylightSavings>\n"
-            "<tt:TimeZone><tt:TZ>CST-0:00:00</tt:TZ>\n</tt:TimeZone>\n"
-            + stamp("UTCDateTime")
-            + stamp("LocalDateTime")
-            + "</tds:SystemDateAndTime>\n</tds:GetSystemDateAndTimeResponse>\n"
-        )
+        return tpl.system_date_and_time(self.camera_now())
 
     def _get_capabilities(self, request: ET.Element) -> str:
         category = (request.findtext(f"{{{DEVICE_NS}}}Category") or "All").strip()
-        parts = {
-            "Device": (
-                f"<tt:Device><tt:XAddr>{self.base_url}{DEVICE_PATH}</tt:XAddr>\n"
-                "<tt:Network><tt:IPFilter>true</tt:IPFilter>\n"
-                "<tt:ZeroConfiguration>true</tt:ZeroConfiguration>\n"
-                "<tt:IPVersion6>true</tt:IPVersion6>\n<tt:DynDNS>true</tt:DynDNS>\n"
-                "</tt:Network>\n<tt:System><tt:DiscoveryResolve>false</tt:DiscoveryResolve>\n"
-                "<tt:DiscoveryBye>true</tt:DiscoveryBye>\n"
-                "<tt:RemoteDiscovery>false</tt:RemoteDiscovery>\n"
-                "<tt:SystemBackup>false</tt:SystemBackup>\n"
-                "<tt:SystemLogging>true</tt:SystemLogging>\n"
-                "<tt:FirmwareUpgrade>true</tt:FirmwareUpgrade>\n"
-                "<tt:SupportedVersions><tt:Major>2</tt:Major>\n<tt:Minor>60</tt:Minor>\n"
-                "</tt:SupportedVersions>\n</tt:System>\n<tt:IO><tt:InputConnectors>1"
-                "</tt:InputConnectors>\n<tt:RelayOutputs>1</tt:RelayOutputs>\n</tt:IO>\n"
-                "<tt:Security><tt:TLS1.1>false</tt:TLS1.1>\n<tt:TLS1.2>false</tt:TLS1.2>\n"
-                "<tt:OnboardKeyGeneration>false</tt:OnboardKeyGeneration>\n"
-                "<tt:AccessPolicyConfig>false</tt:AccessPolicyConfig>\n"
-                "<tt:X.509Token>false</tt:X.509Token>\n<tt:SAMLToken>false</tt:SAMLToken>\n"
-                "<tt:KerberosToken>false</tt:KerberosToken>\n<tt:RELToken>false</tt:RELToken>\n"
-                "</tt:Security>\n</tt:Device>\n"
-            ),
-            "Media": (
-                f"<tt:Media><tt:XAddr>{self.base_url}{MEDIA_PATH}</tt:XAddr>\n"
-                "<tt:StreamingCapabilities><tt:RTPMulticast>true</tt:RTPMulticast>\n"
-                "<tt:RTP_TCP>true</tt:RTP_TCP>\n<tt:RTP_RTSP_TCP>true</tt:RTP_RTSP_TCP>\n"
-                "</tt:StreamingCapabilities>\n</tt:Media>\n"
-            ),
-            "PTZ": f"<tt:PTZ><tt:XAddr>{self.base_url}{PTZ_PATH}</tt:XAddr>\n</tt:PTZ>\n",
-        }
+        parts = tpl.capability_parts(self.base_url)
         if category != "All" and category not in parts:
             raise _receiver(
                 f"no {category} capability", "ter:ActionNotSupported", "ter:NoSuchService"
             )
         chosen = parts.values() if category == "All" else [parts[category]]
-        return _envelope(
-            "<tds:GetCapabilitiesResponse><tds:Capabilities>"
-            + "".join(chosen)
-            + "</tds:Capabilities>\n</tds:GetCapabilitiesResponse>\n"
-        )
+        return tpl.capabilities(chosen)
 
     def _get_services(self, _request: ET.Element) -> str:
         if not self.get_services_supported:
             raise _receiver("GetServices not implemented", "ter:ActionNotSupported")
-        services = [
-            (DEVICE_NS, DEVICE_PATH, 17, 12),
-            (MEDIA_NS, MEDIA_PATH, 17, 12),
-            (PTZ_NS, PTZ_PATH, 17, 12),
-        ]
-        return _envelope(
-            "<tds:GetServicesResponse>"
-            + "".join(
-                f"<tds:Service><tds:Namespace>{ns}</tds:Namespace>\n<tds:XAddr>{self.base_url}"
-                f"{path}</tds:XAddr>\n<tds:Version><tt:Major>{major}</tt:Major>\n<tt:Minor>"
-                f"{minor}</tt:Minor>\n</tds:Version>\n</tds:Service>\n"
-                for ns, path, major, minor in services
-            )
-            + "</tds:GetServicesResponse>\n"
-        )
+        return tpl.services(self.base_url)
 
     def _get_device_information(self, _request: ET.Element) -> str:
-        d = self.device_info
-        return _envelope(
-            "<tds:GetDeviceInformationResponse>"
-            f"<tds:Manufacturer>{escape(d.manufacturer)}</tds:Manufacturer>\n"
-            f"<tds:Model>{escape(d.model)}</tds:Model>\n"
-            f"<tds:FirmwareVersion>{escape(d.firmware)}</tds:FirmwareVersion>\n"
-            f"<tds:SerialNumber>{escape(d.serial)}</tds:SerialNumber>\n"
-            f"<tds:HardwareId>{escape(d.hardware_id)}</tds:HardwareId>\n"
-            "</tds:GetDeviceInformationResponse>\n"
-        )
+        return tpl.device_information(self.device_info)
 
     # --- media service --------------------------------------------------------------------
 
     def _get_profiles(self, _request: ET.Element) -> str:
-        return _envelope(f"<trt:GetProfilesResponse>{_PROFILE_XML}</trt:GetProfilesResponse>\n")
+        return tpl.envelope(
+            f"<trt:GetProfilesResponse>{tpl.PROFILE_XML}</trt:GetProfilesResponse>\n"
+        )
 
     def _get_stream_uri(self, request: ET.Element) -> str:
         _check_profile(request)
-        return _envelope(_media_uri("GetStreamUriResponse", self.stream_uri_value, "PT60S"))
+        return tpl.envelope(tpl.media_uri("GetStreamUriResponse", self.stream_uri_value, "PT60S"))
 
     def _get_snapshot_uri(self, request: ET.Element) -> str:
         _check_profile(request)
-        return _envelope(_media_uri("GetSnapshotUriResponse", self.snapshot_uri, "PT0S"))
+        return tpl.envelope(tpl.media_uri("GetSnapshotUriResponse", self.snapshot_uri, "PT0S"))
 
     # --- PTZ service ----------------------------------------------------------------------
 
     def _get_presets(self, _request: ET.Element) -> str:
-        items = "".join(
-            f"<tptz:Preset token={quoteattr(p.id)}><tt:Name>{escape(p.name)}</tt:Name>\n"
-            f"<tt:PTZPosition>{_vector_xml(p.position)}</tt:PTZPosition>\n</tptz:Preset>\n"
-            for p in self.ptz.presets()
-        )
-        return _envelope(f"<tptz:GetPresetsResponse>{items}</tptz:GetPresetsResponse>\n")
+        return tpl.presets(self.ptz.presets())
 
     def _goto_preset(self, request: ET.Element) -> str:
         token = (request.findtext(f"{{{PTZ_NS}}}PresetToken") or "").strip()
@@ -494,14 +378,14 @@ class OnvifServer:
             self.ptz.goto_preset(token)
         except KeyError:
             raise _sender(f"no preset {token!r}", "ter:InvalidArgVal", "ter:NoToken") from None
-        return _envelope("<tptz:GotoPresetResponse></tptz:GotoPresetResponse>\n")
+        return tpl.envelope("<tptz:GotoPresetResponse></tptz:GotoPresetResponse>\n")
 
     def _absolute_move(self, request: ET.Element) -> str:
         position = request.find(f"{{{PTZ_NS}}}Position")
         if position is None:
             raise _sender("AbsoluteMove without Position", "ter:InvalidArgVal", "ter:NoEntity")
         now = self.ptz.position()
-        pan_x, tilt_y, zoom_x = spaces.generic_from_position(_clamped(now))
+        pan_x, tilt_y, zoom_x = spaces.generic_from_position(tpl.clamped(now))
         pantilt = next((el for el in position if _local(el.tag) == "PanTilt"), None)
         zoom = next((el for el in position if _local(el.tag) == "Zoom"), None)
         try:
@@ -515,18 +399,12 @@ class OnvifServer:
                 f"position off range: {exc}", "ter:InvalidArgVal", "ter:InvalidPosition"
             ) from exc
         self.ptz.absolute_move(target)
-        return _envelope("<tptz:AbsoluteMoveResponse></tptz:AbsoluteMoveResponse>\n")
+        return tpl.envelope("<tptz:AbsoluteMoveResponse></tptz:AbsoluteMoveResponse>\n")
 
     def _get_status(self, _request: ET.Element) -> str:
         state = "MOVING" if self.ptz.reported_moving() else "IDLE"
         utc = self.camera_now().strftime("%Y-%m-%dT%H:%M:%SZ")
-        return _envelope(
-            "<tptz:GetStatusResponse><tptz:PTZStatus><tt:Position>"
-            f"{_vector_xml(self.ptz.position())}</tt:Position>\n"
-            f"<tt:MoveStatus><tt:PanTilt>{state}</tt:PanTilt>\n<tt:Zoom>{state}</tt:Zoom>\n"
-            f"</tt:MoveStatus>\n<tt:UtcTime>{utc}</tt:UtcTime>\n"
-            "</tptz:PTZStatus>\n</tptz:GetStatusResponse>\n"
-        )
+        return tpl.status(self.ptz.position(), state, utc)
 
     # --- snapshot over HTTP digest --------------------------------------------------------
 
@@ -562,150 +440,10 @@ class OnvifServer:
         )
 
 
-def _envelope(body: str) -> str:
-    return _ENVELOPE_OPEN + body + _ENVELOPE_CLOSE
-
-
 def _check_profile(request: ET.Element) -> None:
     token = next((el.text for el in request if _local(el.tag) == "ProfileToken"), None)
     if token is not None and token.strip() != PROFILE_TOKEN:
         raise _sender(f"no profile {token!r}", "ter:InvalidArgVal", "ter:NoProfile")
-
-
-def _clamped(p: PTZPosition) -> PTZPosition:
-    """A pose clamped to the ranges the generic spaces cover."""
-    tilt = min(max(p.tilt_deg, spaces.TILT_MIN_DEG), spaces.TILT_MAX_DEG)
-    return PTZPosition(p.pan_deg, tilt, min(max(p.zoom, spaces.ZOOM_MIN), spaces.ZOOM_MAX))
-
-
-def _vector_xml(p: PTZPosition) -> str:
-    x, y, z = spaces.generic_from_position(_clamped(p))
-    return (
-        f'<tt:PanTilt x="{_f6(x)}" y="{_f6(y)}" space="{spaces.PANTILT_POSITION_SPACE}"/>\n'
-        f'<tt:Zoom x="{_f6(z)}" space="{spaces.ZOOM_POSITION_SPACE}"/>\n'
-    )
-
-
-def _media_uri(response: str, uri: str, timeout: str) -> str:
-    return (
-        f"<trt:{response}><trt:MediaUri><tt:Uri>{escape(uri)}</tt:Uri>\n"
-        "<tt:InvalidAfterConnect>false</tt:InvalidAfterConnect>\n"
-        "<tt:InvalidAfterReboot>false</tt:InvalidAfterReboot>\n"
-        f"<tt:Timeout>{timeout}</tt:Timeout>\n</trt:MediaUri>\n</trt:{response}>\n"
-    )
-
-
-def _analytics_module(name: str, kind: str, sens: str, layout: str) -> str:
-    return (
-        f'<tt:AnalyticsModule Name="{name}" Type="{kind}"><tt:Parameters>'
-        f'<tt:SimpleItem Name="Sensitivity" Value="{sens}"/>\n{layout}'
-        "</tt:Parameters>\n</tt:AnalyticsModule>\n"
-    )
-
-
-def _transform(name: str, sx: str, sy: str, field: list[tuple[str, str]]) -> str:
-    points = "".join(f'<tt:Point x="{x}" y="{y}"/>\n' for x, y in field)
-    return (
-        f'<tt:ElementItem Name="{name}"><tt:Transformation>'
-        '<tt:Translate x="-1.000000" y="-1.000000"/>\n'
-        f'<tt:Scale x="{sx}" y="{sy}"/>\n</tt:Transformation>\n</tt:ElementItem>\n'
-        '<tt:ElementItem Name="Field"><tt:PolygonConfiguration><tt:Polygon>'
-        f"{points}</tt:Polygon>\n</tt:PolygonConfiguration>\n</tt:ElementItem>\n"
-    )
-
-
-_SQUARE = [("0", "0"), ("0", "1000"), ("1000", "1000"), ("1000", "0")]
-_PAL = [("0", "0"), ("0", "576"), ("704", "576"), ("704", "0")]
-_ZERO = [("0", "0")] * 4
-_GENERIC = "http://www.onvif.org/ver10/tptz"
-
-# Profile_1 as the Hikvision capture has it (including the encoding="H265" attribute beside
-# <tt:Encoding>H264), plus the PTZConfiguration a dome adds.
-_PROFILE_XML = (
-    f'<trt:Profiles token="{PROFILE_TOKEN}" fixed="true"><tt:Name>mainStream</tt:Name>\n'
-    '<tt:VideoSourceConfiguration token="VideoSourceToken"><tt:Name>VideoSourceConfig</tt:Name>\n'
-    "<tt:UseCount>2</tt:UseCount>\n<tt:SourceToken>VideoSource_1</tt:SourceToken>\n"
-    '<tt:Bounds x="0" y="0" width="1920" height="1080"></tt:Bounds>\n'
-    "</tt:VideoSourceConfiguration>\n"
-    '<tt:VideoEncoderConfiguration token="VideoEncoderToken_1" encoding="H265">'
-    "<tt:Name>VideoEncoder_1</tt:Name>\n<tt:UseCount>1</tt:UseCount>\n"
-    "<tt:Encoding>H264</tt:Encoding>\n<tt:Resolution><tt:Width>1920</tt:Width>\n"
-    "<tt:Height>1080</tt:Height>\n</tt:Resolution>\n<tt:Quality>5.000000</tt:Quality>\n"
-    "<tt:RateControl><tt:FrameRateLimit>10</tt:FrameRateLimit>\n"
-    "<tt:EncodingInterval>1</tt:EncodingInterval>\n<tt:BitrateLimit>4096</tt:BitrateLimit>\n"
-    "</tt:RateControl>\n<tt:H264><tt:GovLength>10</tt:GovLength>\n"
-    "<tt:H264Profile>Main</tt:H264Profile>\n</tt:H264>\n"
-    "<tt:Multicast><tt:Address><tt:Type>IPv4</tt:Type>\n"
-    "<tt:IPv4Address>0.0.0.0</tt:IPv4Address>\n</tt:Address>\n<tt:Port>8860</tt:Port>\n"
-    "<tt:TTL>128</tt:TTL>\n<tt:AutoStart>false</tt:AutoStart>\n</tt:Multicast>\n"
-    "<tt:SessionTimeout>PT5S</tt:SessionTimeout>\n</tt:VideoEncoderConfiguration>\n"
-    '<tt:VideoAnalyticsConfiguration token="VideoAnalyticsToken">'
-    "<tt:Name>VideoAnalyticsName</tt:Name>\n<tt:UseCount>2</tt:UseCount>\n"
-    "<tt:AnalyticsEngineConfiguration>"
-    + _analytics_module(
-        "MyCellMotionModule",
-        "tt:CellMotionEngine",
-        "80",
-        '<tt:ElementItem Name="Layout"><tt:CellLayout Columns="22" Rows="18"><tt:Transformation>'
-        '<tt:Translate x="-1.000000" y="-1.000000"/>\n<tt:Scale x="0.090909" y="0.111111"/>\n'
-        "</tt:Transformation>\n</tt:CellLayout>\n</tt:ElementItem>\n",
-    )
-    + _analytics_module(
-        "MyLineDetectorModule",
-        "tt:LineDetectorEngine",
-        "50",
-        _transform("Layout", "0.002000", "0.002000", _SQUARE),
-    )
-    + _analytics_module(
-        "MyFieldDetectorModule",
-        "tt:FieldDetectorEngine",
-        "50",
-        _transform("Layout", "0.002000", "0.002000", _SQUARE),
-    )
-    + _analytics_module(
-        "MyTamperDetecModule",
-        "hikxsd:TamperEngine",
-        "0",
-        _transform("Transformation", "0.002841", "0.003472", _PAL),
-    )
-    + "</tt:AnalyticsEngineConfiguration>\n<tt:RuleEngineConfiguration>"
-    '<tt:Rule Name="MyMotionDetectorRule" Type="tt:CellMotionDetector"><tt:Parameters>'
-    '<tt:SimpleItem Name="MinCount" Value="5"/>\n'
-    '<tt:SimpleItem Name="AlarmOnDelay" Value="1000"/>\n'
-    '<tt:SimpleItem Name="AlarmOffDelay" Value="1000"/>\n'
-    '<tt:SimpleItem Name="ActiveCells" Value="0P8A8A=="/>\n</tt:Parameters>\n</tt:Rule>\n'
-    '<tt:Rule Name="MyTamperDetectorRule" Type="hikxsd:TamperDetector"><tt:Parameters>'
-    '<tt:ElementItem Name="Field"><tt:PolygonConfiguration><tt:Polygon>'
-    + "".join(f'<tt:Point x="{x}" y="{y}"/>\n' for x, y in _ZERO)
-    + "</tt:Polygon>\n</tt:PolygonConfiguration>\n</tt:ElementItem>\n</tt:Parameters>\n"
-    "</tt:Rule>\n</tt:RuleEngineConfiguration>\n</tt:VideoAnalyticsConfiguration>\n"
-    '<tt:PTZConfiguration token="PTZToken"><tt:Name>PTZ</tt:Name>\n'
-    "<tt:UseCount>1</tt:UseCount>\n<tt:NodeToken>PTZNODETOKEN</tt:NodeToken>\n"
-    f"<tt:DefaultAbsolutePantTiltPositionSpace>{spaces.PANTILT_POSITION_SPACE}"
-    "</tt:DefaultAbsolutePantTiltPositionSpace>\n"
-    f"<tt:DefaultAbsoluteZoomPositionSpace>{spaces.ZOOM_POSITION_SPACE}"
-    "</tt:DefaultAbsoluteZoomPositionSpace>\n"
-    f"<tt:DefaultRelativePanTiltTranslationSpace>{_GENERIC}/PanTiltSpaces/"
-    "TranslationGenericSpace</tt:DefaultRelativePanTiltTranslationSpace>\n"
-    f"<tt:DefaultRelativeZoomTranslationSpace>{_GENERIC}/ZoomSpaces/TranslationGenericSpace"
-    "</tt:DefaultRelativeZoomTranslationSpace>\n"
-    f"<tt:DefaultContinuousPanTiltVelocitySpace>{_GENERIC}/PanTiltSpaces/VelocityGenericSpace"
-    "</tt:DefaultContinuousPanTiltVelocitySpace>\n"
-    f"<tt:DefaultContinuousZoomVelocitySpace>{_GENERIC}/ZoomSpaces/VelocityGenericSpace"
-    "</tt:DefaultContinuousZoomVelocitySpace>\n"
-    f'<tt:DefaultPTZSpeed><tt:PanTilt x="0.100000" y="0.100000" space="{_GENERIC}/PanTiltSpaces/'
-    'GenericSpeedSpace"/>\n'
-    f'<tt:Zoom x="1.000000" space="{_GENERIC}/ZoomSpaces/ZoomGenericSpeedSpace"/>\n'
-    "</tt:DefaultPTZSpeed>\n<tt:DefaultPTZTimeout>PT300S</tt:DefaultPTZTimeout>\n"
-    f"<tt:PanTiltLimits><tt:Range><tt:URI>{spaces.PANTILT_POSITION_SPACE}</tt:URI>\n"
-    "<tt:XRange><tt:Min>-1.000000</tt:Min>\n<tt:Max>1.000000</tt:Max>\n</tt:XRange>\n"
-    "<tt:YRange><tt:Min>-1.000000</tt:Min>\n<tt:Max>1.000000</tt:Max>\n</tt:YRange>\n"
-    "</tt:Range>\n</tt:PanTiltLimits>\n"
-    f"<tt:ZoomLimits><tt:Range><tt:URI>{spaces.ZOOM_POSITION_SPACE}</tt:URI>\n"
-    "<tt:XRange><tt:Min>0.000000</tt:Min>\n<tt:Max>1.000000</tt:Max>\n</tt:XRange>\n"
-    "</tt:Range>\n</tt:ZoomLimits>\n</tt:PTZConfiguration>\n"
-    "<tt:Extension></tt:Extension>\n</trt:Profiles>\n"
-)
 
 
 class _HTTPServer(ThreadingHTTPServer):
