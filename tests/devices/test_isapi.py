@@ -377,7 +377,8 @@ def test_settings_style_secret_is_accepted(server: IsapiServer) -> None:
         def __repr__(self) -> str:
             return "Secret('**********')"
 
-    IsapiCamera("left", server.base_url, USER, Secret()).status()
+    status = IsapiCamera("left", server.base_url, USER, Secret()).status()
+    assert 0.0 <= status.position.pan_deg < 360.0
 
 
 def test_base_url_with_credentials_is_refused() -> None:
@@ -435,9 +436,10 @@ def test_digest_challenge_replay_and_stale_nonce(make_server: ServerFactory) -> 
 
 def test_expired_nonces_are_renewed_transparently(make_server: ServerFactory) -> None:
     cam = connect(make_server(nonce_ttl_s=0.2))
-    cam.status()
+    first = cam.status()
     time.sleep(0.3)
-    cam.status()  # stale="TRUE" -> requests answers the fresh challenge
+    again = cam.status()  # stale="TRUE" -> requests answers the fresh challenge
+    assert again.position == first.position
 
 
 @pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")

@@ -97,7 +97,10 @@ def test_contract_example_points_parse() -> None:
 def test_pixels_on_the_image_border_are_accepted(doc: dict[str, Any]) -> None:
     _point(doc, "P11.1")["left"] = [-0.5, -0.5]
     _point(doc, "P11.2")["right"] = [1919.5, 1079.5]
-    load(doc)
+    survey = load(doc)
+    by_id = {p.id: p for p in survey.points}
+    assert by_id["P11.1"].uv_left == (-0.5, -0.5)
+    assert by_id["P11.2"].uv_right == (1919.5, 1079.5)
 
 
 def test_optional_pole_and_intrinsics(doc: dict[str, Any]) -> None:
