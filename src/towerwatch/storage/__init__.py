@@ -1,0 +1,28 @@
+"""Storage: SQLAlchemy models, engine/session factories, migrations and service functions.
+
+Nothing is built at import time: callers make an engine with :func:`make_engine`.
+"""
+
+from towerwatch.storage.engine import make_engine, make_session_factory, normalize_url
+from towerwatch.storage.models import (
+    Alarm,
+    ApiKey,
+    Audit,
+    Base,
+    Calibration,
+    Cycle,
+    Measurement,
+)
+
+__all__ = [
+    "Alarm",
+    "ApiKey",
+    "Audit",
+    "Base",
+    "Calibration",
+    "Cycle",
+    "Measurement",
+    "make_engine",
+    "make_session_factory",
+    "normalize_url",
+]
