@@ -1,0 +1,425 @@
+"""Pure alarm rules of one surveillance cycle: measured objects in, alarm decisions out.
+
+No I/O, no database, no clock: the cycle passes in what it measured and gets back small frozen
+dataclasses that map one to one onto the storage services (`ClearanceObservation` for
+`upsert_clearance_alarm`, `DeviceDecision` for `upsert_device_alarm`).
+
+The uncertainty rule (conservative comparison). Every clearance the geometry layer measures
+carries a first-order 1-sigma value. The severity is decided on the *pessimistic* clearances
+
+    distance_c = distance_m   - k * sigma_distance_m
+    vertical_c = vertical_m   - k * sigma_vertical_m
+    horizontal_c = max(horizontal_m - k * sigma_horizontal_m, 0)
+
+with `k = RuleParams.k_sigma` (default 1.0: an object whose clearance is one sigma inside a
+limit counts as inside). The vertical limits of the standards apply to objects *under* a
+conductor; they are used only when `horizontal_c <= RuleParams.vertical_corridor_m` (default
+3.0 m, an allowance for conductor blow-out); beside the line only the 3-D limits apply. The
+stored `clearance_m` is the measured (best-estimate) 3-D distance; the conservative values are
+kept in the `Decision` as the basis of the severity.
+
+Trust: a measurement whose largest clearance sigma exceeds `RuleParams.max_sigma_m` (default
+1.0 m), whose numbers are not finite, whose covariance is not a finite symmetric PSD 3x3 matrix,
+or whose top point lies clearly below the ground, is refused with a reason (`Refusal`): it is
+reported, never an alarm. Its fingerprint is still "held" so that an untrustworthy cycle never
+counts towards resolving an open alarm at that place.
+
+Fingerprints: `clearance_fingerprint` (view + GCS ground cell of `cell_m`) with hysteresis: a
+point within `snap_radius_m` of an already open alarm of the view (positions passed in as
+`known`) takes that alarm's fingerprint, so measurement noise near a cell border does not split
+one object into two alarms.
+
+A cycle with any device fault yields no clearance decisions and must not be counted as a clear
+cycle (`CycleResult.clearance_evaluated` is False).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from towerwatch.config.models import ThresholdsConfig
+from towerwatch.geometry.conductor import Clearance
+from towerwatch.storage.alarms import ClearanceObservation, clearance_fingerprint
+
+Severity = Literal["notice", "warning", "critical"]
+SEVERITIES: tuple[Severity, ...] = ("notice", "warning", "critical")
+SEVERITY_RANK: dict[str, int] = {name: rank for rank, name in enumerate(SEVERITIES)}
+_SEVERITY_BY_NAME: dict[str, Severity] = {name: name for name in SEVERITIES}
+
+RefusalReason = Literal["non_finite", "bad_covariance", "sigma_too_large", "below_ground"]
+
+DeviceCode = Literal["camera_offline", "camera_moved", "no_active_calibration"]
+DEVICE_CODES: tuple[DeviceCode, ...] = ("camera_offline", "camera_moved", "no_active_calibration")
+DEFAULT_DEVICE_SEVERITY: dict[str, Severity] = {
+    "camera_offline": "critical",  # the view is blind
+    "camera_moved": "warning",  # measurements withheld until the pose is restored
+    "no_active_calibration": "warning",  # nothing can be measured until staff calibrate
+}
+
+
+@dataclass(frozen=True)
+class RuleParams:
+    """Tunable constants of the clearance rules (metres, sigmas)."""
+
+    k_sigma: float = 1.0  # sigmas subtracted from each clearance before comparing
+    max_sigma_m: float = 1.0  # a clearance sigma above this: "cannot measure"
+    cell_m: float = 2.0  # fingerprint ground cell
+    snap_radius_m: float = 1.5  # hysteresis: reuse an open alarm's fingerprint within this
+    vertical_corridor_m: float = 3.0  # vertical limits apply within this horizontal offset
+    below_ground_m: float = 1.0  # a top point lower than this below ground is refused
+
+    def __post_init__(self) -> None:
+        checks = {
+            "k_sigma": 0.0 <= self.k_sigma <= 10.0,
+            "max_sigma_m": self.max_sigma_m > 0.0,
+            "cell_m": self.cell_m > 0.0,
+            "snap_radius_m": self.snap_radius_m >= 0.0,
+            "vertical_corridor_m": self.vertical_corridor_m >= 0.0,
+            "below_ground_m": self.below_ground_m >= 0.0,
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not (ok and math.isfinite(value)):
+                raise ValueError(f"RuleParams.{name} out of range: {value!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class MeasuredObject:
+    """One object measured in a cycle: class, top point (GCS, m) with covariance, clearance."""
+
+    object_class: str
+    X_gcs: tuple[float, float, float]
+    cov_gcs: ArrayLike  # 3x3 covariance of X_gcs, m^2
+    clearance: Clearance  # to the nearest conductor, with sigmas
+    height_m: float  # height of the top point above ground
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The verdict on one trusted measurement; `severity` None means "clear"."""
+
+    view: str
+    fingerprint: str
+    object_class: str
+    severity: Severity | None
+    clearance_m: float  # measured 3-D distance to the nearest conductor
+    vertical_m: float
+    horizontal_m: float
+    conservative_clearance_m: float  # clearance_m - k * sigma
+    conservative_vertical_m: float  # vertical_m - k * sigma
+    sigma_clearance_m: float
+    sigma_vertical_m: float
+    height_m: float
+    position_gcs: tuple[float, float, float]
+    conductor: str
+
+    @property
+    def alarms(self) -> bool:
+        """True when this decision raises (or refreshes) a clearance alarm."""
+        return self.severity is not None
+
+    def to_observation(
+        self,
+        seen_at: datetime,
+        snapshot_path: str | None = None,
+        measurement_id: int | None = None,
+    ) -> ClearanceObservation:
+        """The storage DTO of an alarming decision; ValueError for a clear one."""
+        if self.severity is None:
+            raise ValueError(f"decision {self.fingerprint} is clear: no alarm to store")
+        return ClearanceObservation(
+            view=self.view,
+            fingerprint=self.fingerprint,
+            severity=self.severity,
+            clearance_m=self.clearance_m,
+            height_m=self.height_m,
+            position_gcs=self.position_gcs,
+            seen_at=seen_at,
+            conductor=self.conductor,
+            snapshot_path=snapshot_path,
+            measurement_id=measurement_id,
+        )
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A measurement too uncertain (or malformed) to alarm on: reported, never an alarm."""
+
+    view: str
+    fingerprint: str | None  # None when the position itself is not finite
+    object_class: str
+    reason: RefusalReason
+    detail: str
+
+
+@dataclass(frozen=True)
+class DeviceFault:
+    """A fault the cycle ran into; `camera` is "left"/"right" or None for the view."""
+
+    code: DeviceCode
+    detail: str = ""
+    camera: str | None = None
+
+
+@dataclass(frozen=True)
+class DeviceDecision:
+    """A device alarm to open or refresh (`upsert_device_alarm(view, code, severity, ...)`)."""
+
+    view: str
+    code: DeviceCode
+    severity: Severity
+    message: str
+
+    @property
+    def fingerprint(self) -> str:
+        """The fingerprint storage gives this device alarm."""
+        return f"{self.view}:device:{self.code}"
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    """Everything the rules decided for one cycle of one view."""
+
+    view: str
+    clearance_evaluated: bool  # False for a faulted cycle: do not record a clear cycle
+    decisions: tuple[Decision, ...] = ()
+    refusals: tuple[Refusal, ...] = ()
+    device: tuple[DeviceDecision, ...] = ()
+    _held: frozenset[str] = field(default=frozenset(), repr=False)
+
+    @property
+    def alarming(self) -> tuple[Decision, ...]:
+        """Decisions that raise or refresh an alarm."""
+        return tuple(d for d in self.decisions if d.alarms)
+
+    @property
+    def fingerprints_seen(self) -> frozenset[str]:
+        """Fingerprints not to count as clear: alarming decisions and refused measurements."""
+        return frozenset(d.fingerprint for d in self.alarming) | self._held
+
+    def observations(self, seen_at: datetime) -> list[ClearanceObservation]:
+        """Storage DTOs of the alarming decisions."""
+        return [d.to_observation(seen_at) for d in self.alarming]
+
+
+# ---------------------------------------------------------------- clearance rules
+
+
+def conservative_severity(
+    thresholds: ThresholdsConfig,
+    object_class: str,
+    clearance: Clearance,
+    params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+) -> Severity | None:
+    """Severity of a clearance after subtracting k sigma from each component (see module doc).
+
+    >>> from towerwatch.config.models import default_threshold_tree
+    >>> t = ThresholdsConfig(**default_threshold_tree(220))
+    >>> c = Clearance("A", 4.2, 20.0, 4.2, np.zeros(3), sigma_distance_m=0.3)
+    >>> conservative_severity(t, "tree", c), conservative_severity(t, "tree", c, RuleParams(0.0))
+    ('critical', 'warning')
+    """
+    k = params.k_sigma
+    distance_c = clearance.distance_m - k * clearance.sigma_distance_m
+    vertical_c = clearance.vertical_m - k * clearance.sigma_vertical_m
+    horizontal_c = max(clearance.horizontal_m - k * clearance.sigma_horizontal_m, 0.0)
+    if horizontal_c > params.vertical_corridor_m:
+        vertical_c = math.inf  # beside the line: the vertical limits do not apply
+    level = thresholds.for_class(object_class).severity(vertical_c, distance_c)
+    if level is None:
+        return None
+    if level not in _SEVERITY_BY_NAME:
+        raise ValueError(f"unknown severity {level!r} from thresholds")
+    return _SEVERITY_BY_NAME[level]
+
+
+def assign_fingerprint(
+    view: str,
+    x_gcs: float,
+    y_gcs: float,
+    known: Mapping[str, tuple[float, float]] | None = None,
+    params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+) -> str:
+    """Fingerprint of a ground position: the nearest known one within snap radius, else its cell.
+
+    >>> assign_fingerprint("v", 4.1, 1.0)
+    'v:clearance:2:0'
+    >>> assign_fingerprint("v", 4.1, 1.0, known={"v:clearance:1:0": (3.9, 1.0)})
+    'v:clearance:1:0'
+    """
+    best: tuple[float, str] | None = None
+    for fingerprint, (x, y) in (known or {}).items():
+        d = math.hypot(x - x_gcs, y - y_gcs)
+        if d <= params.snap_radius_m and (best is None or (d, fingerprint) < best):
+            best = (d, fingerprint)
+    if best is not None:
+        return best[1]
+    return clearance_fingerprint(view, x_gcs, y_gcs, cell_m=params.cell_m)
+
+
+def _refusal_reason(obj: MeasuredObject, params: RuleParams) -> tuple[RefusalReason, str] | None:
+    c = obj.clearance
+    values = (
+        *obj.X_gcs,
+        obj.height_m,
+        c.distance_m,
+        c.vertical_m,
+        c.horizontal_m,
+        c.sigma_distance_m,
+        c.sigma_vertical_m,
+        c.sigma_horizontal_m,
+    )
+    if not all(math.isfinite(float(v)) for v in values):
+        return "non_finite", "position, height or clearance is NaN or infinite"
+    cov = np.asarray(obj.cov_gcs, dtype=np.float64)
+    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+        return "bad_covariance", f"covariance must be a finite 3x3 matrix, got {cov.shape}"
+    tol = 1e-9 * max(float(np.abs(cov).max()), 1e-300)
+    if not np.allclose(cov, cov.T, rtol=0.0, atol=tol) or np.linalg.eigvalsh(cov).min() < -tol:
+        return "bad_covariance", "covariance is not symmetric positive semi-definite"
+    sigma = max(c.sigma_distance_m, c.sigma_vertical_m, c.sigma_horizontal_m)
+    if sigma > params.max_sigma_m:
+        return (
+            "sigma_too_large",
+            f"clearance sigma {sigma:.2f} m exceeds the {params.max_sigma_m:.2f} m limit",
+        )
+    if obj.height_m < -params.below_ground_m:
+        return "below_ground", f"top point {-obj.height_m:.2f} m below ground: a mismatch"
+    return None
+
+
+def decide_object(
+    view: str,
+    obj: MeasuredObject,
+    thresholds: ThresholdsConfig,
+    known: Mapping[str, tuple[float, float]] | None = None,
+    params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+) -> Decision | Refusal:
+    """The verdict on one measured object: a Decision, or a Refusal with its reason."""
+    x, y, z = (float(v) for v in obj.X_gcs)
+    finite_xy = math.isfinite(x) and math.isfinite(y)
+    fingerprint = assign_fingerprint(view, x, y, known, params) if finite_xy else None
+    refused = _refusal_reason(obj, params)
+    if refused is not None:
+        return Refusal(view, fingerprint, obj.object_class, refused[0], refused[1])
+    assert fingerprint is not None  # finite positions pass _refusal_reason only
+    c = obj.clearance
+    k = params.k_sigma
+    return Decision(
+        view=view,
+        fingerprint=fingerprint,
+        object_class=obj.object_class,
+        severity=conservative_severity(thresholds, obj.object_class, c, params),
+        clearance_m=c.distance_m,
+        vertical_m=c.vertical_m,
+        horizontal_m=c.horizontal_m,
+        conservative_clearance_m=c.distance_m - k * c.sigma_distance_m,
+        conservative_vertical_m=c.vertical_m - k * c.sigma_vertical_m,
+        sigma_clearance_m=c.sigma_distance_m,
+        sigma_vertical_m=c.sigma_vertical_m,
+        height_m=float(obj.height_m),
+        position_gcs=(x, y, z),
+        conductor=c.conductor,
+    )
+
+
+def _worse(a: Decision, b: Decision) -> Decision:
+    """The more severe of two decisions on one fingerprint (then the smaller clearance)."""
+
+    def key(d: Decision) -> tuple[int, float]:
+        rank = SEVERITY_RANK[d.severity] if d.severity is not None else -1
+        return (rank, -d.conservative_clearance_m)
+
+    return a if key(a) >= key(b) else b
+
+
+def evaluate_cycle(
+    view: str,
+    objects: Sequence[MeasuredObject],
+    thresholds: ThresholdsConfig,
+    *,
+    faults: Iterable[DeviceFault] = (),
+    known: Mapping[str, tuple[float, float]] | None = None,
+    params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+) -> CycleResult:
+    """All decisions of one cycle; with any device fault, device decisions only.
+
+    `known` maps the fingerprints of the view's open clearance alarms to their ground (x, y).
+    Objects sharing a fingerprint in one cycle collapse into the worst decision.
+    """
+    fault_list = list(faults)
+    if fault_list:
+        return CycleResult(view, False, device=device_decisions(view, fault_list))
+    by_fingerprint: dict[str, Decision] = {}
+    refusals: list[Refusal] = []
+    for obj in objects:
+        verdict = decide_object(view, obj, thresholds, known, params)
+        if isinstance(verdict, Refusal):
+            refusals.append(verdict)
+            continue
+        prev = by_fingerprint.get(verdict.fingerprint)
+        by_fingerprint[verdict.fingerprint] = verdict if prev is None else _worse(prev, verdict)
+    held = frozenset(r.fingerprint for r in refusals if r.fingerprint is not None)
+    return CycleResult(
+        view,
+        True,
+        decisions=tuple(by_fingerprint.values()),
+        refusals=tuple(refusals),
+        _held=held,
+    )
+
+
+# ---------------------------------------------------------------- device rules
+
+
+def device_decisions(
+    view: str,
+    faults: Iterable[DeviceFault],
+    severities: Mapping[str, Severity] = DEFAULT_DEVICE_SEVERITY,
+) -> tuple[DeviceDecision, ...]:
+    """One device decision per fault code (details of both cameras merged), in code order.
+
+    >>> [d.fingerprint for d in device_decisions("v", [DeviceFault("camera_moved")])]
+    ['v:device:camera_moved']
+    """
+    details: dict[str, list[str]] = {}
+    for fault in faults:
+        if fault.code not in DEVICE_CODES:
+            raise ValueError(f"unknown device fault code {fault.code!r}")
+        who = f"{fault.camera} camera" if fault.camera else f"view {view}"
+        text = f"{who}: {fault.detail}" if fault.detail else who
+        details.setdefault(fault.code, [])
+        if text not in details[fault.code]:
+            details[fault.code].append(text)
+    return tuple(
+        DeviceDecision(view, code, severities[code], f"{code}: " + "; ".join(details[code]))
+        for code in DEVICE_CODES
+        if code in details
+    )
+
+
+def resolved_device_codes(
+    faults: Iterable[DeviceFault], checked: Iterable[str] | None = None
+) -> frozenset[DeviceCode]:
+    """Device codes that returned to normal: checked this cycle and not faulted.
+
+    Without `checked`, a fault-free cycle verified every code and a faulted one none (a camera
+    that is offline cannot show it has not moved).
+
+    >>> sorted(resolved_device_codes([]))
+    ['camera_moved', 'camera_offline', 'no_active_calibration']
+    >>> sorted(resolved_device_codes([DeviceFault("camera_moved")], checked=["camera_offline"]))
+    ['camera_offline']
+    """
+    faulted = {f.code for f in faults}
+    if checked is None:
+        return frozenset() if faulted else frozenset(DEVICE_CODES)
+    checked_set = set(checked)
+    return frozenset(c for c in DEVICE_CODES if c in checked_set and c not in faulted)
