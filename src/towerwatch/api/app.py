@@ -1,0 +1,154 @@
+"""The FastAPI app factory: routers under /api/v1, /healthz open, request bodies size-limited."""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from towerwatch.api.routes import alarms
+from towerwatch.api.schemas import Health
+
+logger = logging.getLogger(__name__)
+
+API_PREFIX = "/api/v1"
+DEFAULT_MAX_BODY_BYTES = 64 * 1024
+
+
+class BodySizeLimit:
+    """ASGI middleware: answer 413 to request bodies over max_bytes, declared or streamed.
+
+    The body is read (up to the limit) before the app runs and replayed to it, so an
+    oversized chunked upload never reaches a handler half-read.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = _content_length(scope)
+        if declared is not None and declared > self.max_bytes:
+            await self._too_large(send)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                break  # client went away; let the app see the disconnect
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                await self._too_large(send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _too_large(self, send: Send) -> None:
+        body = b'{"detail":"request body larger than %d bytes"}' % self.max_bytes
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+MAX_ECHOED_INPUT_CHARS = 200
+
+
+def _echoable(value: Any) -> Any:
+    """The part of an invalid input worth echoing: short JSON scalars only."""
+    if value is None or isinstance(value, bool | int):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if isinstance(value, str):
+        return value[:MAX_ECHOED_INPUT_CHARS]
+    return None
+
+
+async def validation_error_handler(_request: Request, exc: Exception) -> JSONResponse:
+    """422 naming each field and reason; never fails on inputs JSON cannot carry (inf, bytes).
+
+    FastAPI's default handler echoes the raw input, so a body like ``{"comment": 1e999}``
+    (parsed as inf) would crash the error response itself into a 500.
+    """
+    assert isinstance(exc, RequestValidationError)
+    detail = [
+        {
+            "type": error.get("type", "value_error"),
+            "loc": list(error.get("loc", ())),
+            "msg": error.get("msg", "invalid value"),
+            "input": _echoable(error.get("input")),
+        }
+        for error in exc.errors()
+    ]
+    return JSONResponse({"detail": detail}, status_code=422)
+
+
+def _content_length(scope: Scope) -> int | None:
+    for name, value in scope.get("headers", ()):
+        if name == b"content-length":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
+
+
+def create_app(
+    session_factory: sessionmaker[Session],
+    *,
+    cursor_key: bytes,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+) -> FastAPI:
+    """Build the API app over a session factory; cursor_key signs pagination cursors."""
+    if len(cursor_key) < 16:
+        raise ValueError("cursor_key must have at least 16 bytes")
+    if max_body_bytes < 1:
+        raise ValueError(f"max_body_bytes must be positive, got {max_body_bytes}")
+    app = FastAPI(
+        title="towerwatch",
+        summary="Clearance alarms of a transmission tower's stereo monitor",
+        version="1",
+    )
+    app.state.session_factory = session_factory
+    app.state.cursor_key = cursor_key
+    app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+    app.add_exception_handler(RequestValidationError, validation_error_handler)
+
+    @app.get("/healthz", tags=["health"])
+    def healthz() -> Health:
+        """Liveness: the process answers (no authentication)."""
+        return Health()
+
+    app.include_router(alarms.router, prefix=API_PREFIX)
+    return app

@@ -1,0 +1,78 @@
+"""Request dependencies of the API and their ``Annotated`` aliases.
+
+The app keeps its session factory and cursor key on ``app.state`` (set by ``create_app``);
+nothing here is built at import time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session, sessionmaker
+
+from towerwatch.storage.apikeys import authenticate, role_at_least
+from towerwatch.storage.models import ROLES, ApiKey
+
+_bearer = HTTPBearer(
+    auto_error=False, scheme_name="ApiKey", description="`Authorization: Bearer <api key>`"
+)
+_CHALLENGE = {"WWW-Authenticate": "Bearer"}
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """One session per request: committed when the handler succeeds, else rolled back."""
+    factory: sessionmaker[Session] = request.app.state.session_factory
+    session = factory()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+def get_cursor_key(request: Request) -> bytes:
+    """The HMAC key that signs pagination cursors."""
+    key: bytes = request.app.state.cursor_key
+    return key
+
+
+# scope="function": commit before the response is sent, so a failed commit is a 500, not a
+# silently lost write behind a 200.
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+CursorKeyDep = Annotated[bytes, Depends(get_cursor_key)]
+_Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+
+
+def current_key(session: SessionDep, credentials: _Credentials) -> ApiKey:
+    """The caller's live API key; 401 if the key is missing, unknown or revoked."""
+    if credentials is None or credentials.scheme.lower() != "bearer":
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing API key", _CHALLENGE)
+    key = authenticate(session, credentials.credentials)
+    if key is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown or revoked API key", _CHALLENGE)
+    return key
+
+
+def require_role(min_role: str) -> Callable[[ApiKey], ApiKey]:
+    """A dependency answering the caller's key if its role is min_role or above, else 403."""
+    if min_role not in ROLES:
+        raise ValueError(f"unknown role {min_role!r}")
+
+    def dependency(key: Annotated[ApiKey, Depends(current_key)]) -> ApiKey:
+        if not role_at_least(key.role, min_role):
+            raise HTTPException(status.HTTP_403_FORBIDDEN, f"role {min_role} or above required")
+        return key
+
+    dependency.__name__ = f"require_{min_role}"
+    return dependency
+
+
+ViewerKey = Annotated[ApiKey, Depends(require_role("viewer"))]
+OperatorKey = Annotated[ApiKey, Depends(require_role("operator"))]
+AdminKey = Annotated[ApiKey, Depends(require_role("admin"))]
