@@ -16,7 +16,7 @@ from typing import Any
 
 from towerwatch.geometry.errors import InputError
 
-COMMANDS = ("calibrate", "locate", "checkerboard", "reproduce", "sim-cameras")
+COMMANDS = ("calibrate", "locate", "checkerboard", "reproduce", "sim-cameras", "db", "apikey")
 
 
 class _Parser(argparse.ArgumentParser):
