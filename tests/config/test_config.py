@@ -443,3 +443,11 @@ def test_mutated_demo_configs_give_a_config_or_a_config_error(draw: st.DataObjec
         else:
             node[path[-1]] = draw.draw(toml_values)
     _check(data, Path("/nonexistent-towerwatch-base"))
+
+
+def test_tooling_variables_are_not_taken_for_config_keys() -> None:
+    # CI sets TOWERWATCH_REQUIRE_POSTGRES; alembic reads TOWERWATCH_DATABASE_URL
+    from towerwatch.config.loader import NON_CONFIG_VARS, apply_env_overrides
+
+    env = dict.fromkeys(NON_CONFIG_VARS, "1")
+    assert apply_env_overrides({"tower_id": "t1"}, env)[0] == {"tower_id": "t1"}

@@ -29,7 +29,17 @@ from towerwatch.config.models import TowerConfig
 
 ENV_PREFIX = "TOWERWATCH_"
 ENV_SEPARATOR = "__"
-NON_CONFIG_VARS = frozenset({"TOWERWATCH_DEBUG", "TOWERWATCH_CONFIG"})
+# Variables of the tooling, not config keys (tests, CI, migrations, the CLI).
+NON_CONFIG_VARS = frozenset(
+    {
+        "TOWERWATCH_DEBUG",
+        "TOWERWATCH_CONFIG",
+        "TOWERWATCH_REQUIRE_POSTGRES",
+        "TOWERWATCH_TEST_PG_URL",
+        "TOWERWATCH_ALEMBIC_DIR",
+        "TOWERWATCH_DATABASE_URL",
+    }
+)
 
 
 class ConfigError(ValueError):
