@@ -21,6 +21,7 @@ import socket
 import threading
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import StrEnum
@@ -75,6 +76,24 @@ class ReaderHealth:
     open_failures: int
     frames: int  # live frames published
     last_frame_age_s: float | None
+
+
+def wait_newer(
+    cond: threading.Condition,
+    latest: Callable[[], Frame | None],
+    after_seq: int,
+    timeout_s: float,
+    stop: threading.Event | None = None,
+) -> Frame | None:
+    """Wait on `cond` until `latest()` has seq > after_seq; None on timeout or stop."""
+    deadline = time.monotonic() + timeout_s
+    with cond:
+        while (frame := latest()) is None or frame.seq <= after_seq:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or (stop is not None and stop.is_set()):
+                return None
+            cond.wait(remaining)
+        return frame
 
 
 def mask_url(url: str) -> str:
@@ -222,14 +241,7 @@ class RtspReader:
 
     def wait_frame(self, after_seq: int = 0, timeout_s: float = 1.0) -> Frame | None:
         """Wait for a frame with seq > after_seq; None on timeout or stop."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while self._latest is None or self._latest.seq <= after_seq:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._stop.is_set():
-                    return None
-                self._cond.wait(remaining)
-            return self._latest
+        return wait_newer(self._cond, lambda: self._latest, after_seq, timeout_s, self._stop)
 
     @property
     def state(self) -> StreamState:

@@ -15,7 +15,7 @@ from datetime import UTC, datetime
 import cv2
 import numpy as np
 
-from towerwatch.capture.rtsp_reader import Frame, ReaderHealth, StreamState
+from towerwatch.capture.rtsp_reader import Frame, ReaderHealth, StreamState, wait_newer
 from towerwatch.devices.base import PTZCamera
 from towerwatch.devices.errors import DeviceError
 
@@ -83,15 +83,8 @@ class SnapshotReader:
             return self._latest
 
     def wait_frame(self, after_seq: int = 0, timeout_s: float = 1.0) -> Frame | None:
-        """Wait for a still newer than after_seq; None on timeout."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while self._latest is None or self._latest.seq <= after_seq:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
-            return self._latest
+        """Wait for a still newer than after_seq; None on timeout or stop."""
+        return wait_newer(self._cond, lambda: self._latest, after_seq, timeout_s, self._stop)
 
     def health(self) -> ReaderHealth:
         """State and last error, in the RTSP reader's terms."""

@@ -33,12 +33,6 @@ def rotation_from_vector(w: Array) -> Array:
     return np.asarray(R, dtype=np.float64)
 
 
-def vector_from_rotation(R: Array) -> Array:
-    """Rotation vector (radians) of a rotation matrix; inverse of rotation_from_vector."""
-    w, _ = cv2.Rodrigues(np.asarray(R, dtype=np.float64))
-    return np.asarray(w, dtype=np.float64).ravel()
-
-
 def perturbed(cam: Camera, names: tuple[str, ...], delta: Array) -> Camera:
     """The camera with the parameter increments `delta` (same order as `names`) applied."""
     K = cam.K.copy()

@@ -87,11 +87,6 @@ class SimulatedPTZ:
         with self._lock:
             self._begin(PTZPosition(position.pan_deg % 360.0, position.tilt_deg, position.zoom))
 
-    def set_preset(self, preset: SimPreset) -> None:
-        """Store or replace a preset."""
-        with self._lock:
-            self._presets[preset.id] = preset
-
     def _position_at(self, now: float) -> PTZPosition:
         if self._duration <= 0 or now >= self._t0 + self._duration:
             return self._target
