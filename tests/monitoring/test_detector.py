@@ -9,8 +9,7 @@ import pytest
 
 from towerwatch.monitoring.detector import Candidate, Detector, FlaggedPoints, FlagQueueFull
 
-PAIR: Any = None  # FlaggedPoints ignores the pair and calibration
-CAL: Any = None
+INP: Any = None  # FlaggedPoints ignores the detection input
 
 
 def test_candidate_point_or_box() -> None:
@@ -33,8 +32,8 @@ def test_flagged_points_is_a_detector_and_drains() -> None:
     fp.flag(a)
     fp.flag(b)
     assert fp.pending == 2
-    assert fp.detect(PAIR, CAL) == [a, b]
-    assert fp.detect(PAIR, CAL) == []
+    assert fp.detect(INP) == [a, b]
+    assert fp.detect(INP) == []
 
 
 def test_flagged_points_bounded() -> None:
@@ -59,7 +58,7 @@ def test_flagged_points_thread_safe() -> None:
 
     def consumer() -> None:
         for _ in range(200):
-            got = fp.detect(PAIR, CAL)
+            got = fp.detect(INP)
             with lock:
                 taken.extend(got)
 
@@ -69,6 +68,6 @@ def test_flagged_points_thread_safe() -> None:
         t.start()
     for t in threads:
         t.join()
-    taken.extend(fp.detect(PAIR, CAL))
+    taken.extend(fp.detect(INP))
     assert len(taken) == 2000
     assert len({c.uv_left for c in taken}) == 2000

@@ -1,8 +1,9 @@
 """The pluggable detector interface and `FlaggedPoints`, externally flagged candidates.
 
-A detector looks at one registered pair of a view and returns candidate encroachment points
-in the left image (pixels, u right, v down), optionally with the matching right-image point;
-the cycle triangulates them against the view's calibration.
+A detector looks at one registered pair of a view (`DetectionInput`) and returns candidate
+encroachment points in the left image (pixels, u right, v down), optionally with the matching
+right-image point; the cycle matches the others and triangulates them against the view's
+drift-corrected calibration.
 """
 
 from __future__ import annotations
@@ -14,8 +15,13 @@ from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+import numpy as np
+
 if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
     from towerwatch.capture.pair import FramePair
+    from towerwatch.capture.registration import ReferenceFrame
     from towerwatch.geometry.calibration import StereoCalibration
 
 logger = logging.getLogger(__name__)
@@ -62,12 +68,33 @@ class Candidate:
         return (0.5 * (u0 + u1), v0)
 
 
+@dataclass(frozen=True, eq=False)
+class DetectionInput:
+    """What a detector sees of one cycle: the pair, its corrected calibration, the references.
+
+    `calibration` holds the cameras drift-corrected for this capture (GCS). `references` are
+    the clear-corridor frames kept with the calibration ("left", "right"), and `R_delta`
+    (3x3 per side) the registration rotation x_cam_now = R_delta @ x_cam_reference. The
+    corridor distances bound the depth of anything worth reporting (metres from the tower).
+    """
+
+    view: str
+    pair: FramePair
+    calibration: StereoCalibration
+    references: dict[str, ReferenceFrame]
+    R_delta: dict[str, NDArray[np.float64]]
+    corridor_near_m: float
+    corridor_far_m: float
+
+
 @runtime_checkable
 class Detector(Protocol):
     """Finds candidate encroachment points in a registered pair of one view."""
 
-    def detect(self, pair: FramePair, calibration: StereoCalibration) -> list[Candidate]:
-        """Candidates in the left image of `pair` (pixels)."""
+    name: str
+
+    def detect(self, inp: DetectionInput) -> list[Candidate]:
+        """Candidates in the left image of `inp.pair` (pixels)."""
         ...
 
 
@@ -85,6 +112,8 @@ class FlaggedPoints:
     >>> fp.pending
     1
     """
+
+    name = "flagged"
 
     def __init__(self, view: str, max_pending: int = DEFAULT_MAX_PENDING) -> None:
         if max_pending < 1:
@@ -110,7 +139,7 @@ class FlaggedPoints:
         with self._lock:
             return len(self._queue)
 
-    def detect(self, pair: FramePair, calibration: StereoCalibration) -> list[Candidate]:  # noqa: ARG002
+    def detect(self, inp: DetectionInput | None = None) -> list[Candidate]:  # noqa: ARG002
         """All pending candidates, oldest first; the queue is emptied."""
         with self._lock:
             taken = list(self._queue)
