@@ -4,7 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint reproduce bench clean system-deps
+.PHONY: test demo lint reproduce bench clean system-deps
+
+DEMO_DIR ?= .demo
+DEMO_PORT ?= 8080
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -14,6 +17,11 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The whole product on the simulated pair, from a fresh state directory; Ctrl-C stops it.
+demo: $(STAMP)
+	rm -rf $(DEMO_DIR)
+	$(BIN)/towerwatch demo --workdir $(DEMO_DIR) --port $(DEMO_PORT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
