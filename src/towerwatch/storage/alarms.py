@@ -331,3 +331,16 @@ def list_alarms(
         last = items[-1]
         next_cursor = encode_cursor(last.last_seen, last.id, key)
     return AlarmPage(items=items, next_cursor=next_cursor)
+
+
+def open_clearance_positions(session: Session, view: str) -> dict[str, tuple[float, float]]:
+    """Fingerprint -> (x_gcs, y_gcs) in metres of the view's active clearance alarms."""
+    stmt = select(Alarm.fingerprint, Alarm.x_gcs, Alarm.y_gcs).where(
+        Alarm.view == view,
+        Alarm.kind == "clearance",
+        Alarm.active.is_(True),
+        Alarm.x_gcs.is_not(None),
+        Alarm.y_gcs.is_not(None),
+    )
+    rows = session.execute(stmt).all()
+    return {fp: (float(x), float(y)) for fp, x, y in rows if x is not None and y is not None}

@@ -130,6 +130,8 @@ class Cycle(Base):
         _one_of("state", CYCLE_STATES),
         Index("ix_cycles_view_started", "view", "started"),
         Index("ix_cycles_started", "started"),
+        # Keyset pagination, newest first per view: (view, id DESC).
+        Index("ix_cycles_view_id", "view", "id"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -148,6 +150,10 @@ class Cycle(Base):
     ptz_poses: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     registration_residual_px: Mapped[float | None] = mapped_column(Float)
     stage_timings_s: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
+    # "schedule" | "manual" | "api" (storage.cycles.CYCLE_TRIGGERS).
+    trigger: Mapped[str] = mapped_column(String(16), default="schedule", server_default="schedule")
+    snapshot_path: Mapped[str | None] = mapped_column(Text)  # relative to the tower's data_dir
+    detections: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
     measurements: Mapped[list[Measurement]] = relationship(
         back_populates="cycle", cascade="all, delete-orphan", passive_deletes=True
@@ -241,6 +247,7 @@ class Measurement(Base):
     clearance_horizontal_sigma_m: Mapped[float | None] = mapped_column(Float)
     conductor: Mapped[str | None] = mapped_column(String(64))
     object_class: Mapped[str | None] = mapped_column(String(32))
+    source: Mapped[str | None] = mapped_column(String(64))  # detector name, e.g. "baseline"
 
     cycle: Mapped[Cycle] = relationship(back_populates="measurements")
     alarm: Mapped[Alarm | None] = relationship(back_populates="measurements")

@@ -1,0 +1,120 @@
+"""Shared database fixtures of the storage tests: SQLite and PostgreSQL, rollback per test.
+
+PostgreSQL tests use a fresh schema on 127.0.0.1:5432 (override with TOWERWATCH_TEST_PG_URL).
+They skip with a reason when the server is unreachable, and fail instead when
+TOWERWATCH_REQUIRE_POSTGRES=1 (CI). test_storage.py keeps its own copies of these fixtures
+(same names); module fixtures win over conftest ones, so both coexist.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from pathlib import Path
+
+import pytest
+from sqlalchemy import Engine, create_engine, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
+
+from towerwatch.storage import migrate
+from towerwatch.storage.engine import make_engine
+
+PG_URL = os.environ.get(
+    "TOWERWATCH_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+BACKENDS = ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
+
+
+@functools.cache
+def postgres_problem() -> str | None:
+    """Why PostgreSQL cannot be used (probed once per test session), or None."""
+    try:
+        engine = create_engine(PG_URL, connect_args={"connect_timeout": 3})
+        with engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+        engine.dispose()
+    except (OperationalError, OSError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        return f"PostgreSQL unreachable at {PG_URL}: {type(exc).__name__}: {first_line}"
+    return None
+
+
+def require_postgres() -> None:
+    """Skip (or, under TOWERWATCH_REQUIRE_POSTGRES=1, fail) when PostgreSQL is unreachable."""
+    reason = postgres_problem()
+    if reason is not None:
+        if os.environ.get("TOWERWATCH_REQUIRE_POSTGRES") == "1":
+            pytest.fail(f"TOWERWATCH_REQUIRE_POSTGRES=1 but {reason}", pytrace=False)
+        pytest.skip(reason)
+
+
+@contextmanager
+def pg_schema() -> Iterator[str]:
+    """A URL whose connections use a fresh, empty schema; dropped afterwards."""
+    schema = f"tw_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(PG_URL)
+    with admin.begin() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    try:
+        url = make_url(PG_URL).update_query_dict({"options": f"-csearch_path={schema}"})
+        yield url.render_as_string(hide_password=False)
+    finally:
+        with admin.begin() as conn:
+            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
+
+
+@contextmanager
+def empty_database(backend: str, directory: Path) -> Iterator[str]:
+    """The URL of a new, empty (unmigrated) database of the backend."""
+    if backend == "sqlite":
+        yield f"sqlite:///{directory / f'tw-{uuid.uuid4().hex[:8]}.db'}"
+    else:
+        require_postgres()
+        with pg_schema() as url:
+            yield url
+
+
+@pytest.fixture(scope="session", params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture
+def fresh_database(backend: str, tmp_path: Path) -> Callable[[], AbstractContextManager[str]]:
+    """A factory of empty databases of the test's backend (for migration tests)."""
+    return lambda: empty_database(backend, tmp_path)
+
+
+@pytest.fixture(scope="session")
+def migrated_url(backend: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A database migrated to head once per test session and backend."""
+    with empty_database(backend, tmp_path_factory.mktemp("db")) as url:
+        migrate.upgrade(url)
+        yield url
+
+
+@pytest.fixture(scope="session")
+def engine(migrated_url: str) -> Iterator[Engine]:
+    eng = make_engine(migrated_url)
+    yield eng
+    eng.dispose()
+
+
+@pytest.fixture
+def session(engine: Engine) -> Iterator[Session]:
+    """A session inside an outer transaction rolled back after the test."""
+    connection = engine.connect()
+    outer = connection.begin()
+    db = Session(bind=connection, join_transaction_mode="create_savepoint")
+    try:
+        yield db
+    finally:
+        db.close()
+        outer.rollback()
+        connection.close()
