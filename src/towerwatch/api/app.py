@@ -1,19 +1,25 @@
-"""The FastAPI app factory: routers under /api/v1, /healthz open, request bodies size-limited."""
+"""The FastAPI app factory: routers under /api/v1, /healthz open, /metrics, bodies size-limited."""
 
 from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from towerwatch.api.routes import alarms
+from towerwatch.api.deps import CHALLENGE, key_from_header
+from towerwatch.api.metrics import build_registry
+from towerwatch.api.routes import admin, alarms, calibrations, cycles, flags, metrics, status
 from towerwatch.api.schemas import Health
+from towerwatch.monitoring.service import MonitorService
+from towerwatch.storage.models import utcnow
 
 logger = logging.getLogger(__name__)
 
@@ -95,13 +101,24 @@ def _echoable(value: Any) -> Any:
     return None
 
 
-async def validation_error_handler(_request: Request, exc: Exception) -> JSONResponse:
+async def validation_error_handler(request: Request, exc: Exception) -> JSONResponse:
     """422 naming each field and reason; never fails on inputs JSON cannot carry (inf, bytes).
 
     FastAPI's default handler echoes the raw input, so a body like ``{"comment": 1e999}``
-    (parsed as inf) would crash the error response itself into a 500.
+    (parsed as inf) would crash the error response itself into a 500. FastAPI also parses
+    a JSON body before it runs the key dependency, so malformed JSON is checked for a live
+    key here: without one the answer is 401, as for every other request.
     """
     assert isinstance(exc, RequestValidationError)
+    if any(error.get("type") == "json_invalid" for error in exc.errors()):
+        factory = request.app.state.session_factory
+        header = request.headers.get("authorization")
+        if await run_in_threadpool(key_from_header, factory, header) is None:
+            return JSONResponse(
+                {"detail": "missing, unknown or revoked API key"},
+                status_code=401,
+                headers=CHALLENGE,
+            )
     detail = [
         {
             "type": error.get("type", "value_error"),
@@ -128,9 +145,17 @@ def create_app(
     session_factory: sessionmaker[Session],
     *,
     cursor_key: bytes,
+    monitor: MonitorService | None = None,
+    data_dir: Path | None = None,
+    tower_id: str = "",
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
 ) -> FastAPI:
-    """Build the API app over a session factory; cursor_key signs pagination cursors."""
+    """Build the API app over a session factory; cursor_key signs pagination cursors.
+
+    monitor is the running daemon (None: an API over the database only, whose daemon routes
+    answer 503); data_dir holds snapshots and reference frames (paths in rows are relative
+    to it).
+    """
     if len(cursor_key) < 16:
         raise ValueError("cursor_key must have at least 16 bytes")
     if max_body_bytes < 1:
@@ -142,6 +167,11 @@ def create_app(
     )
     app.state.session_factory = session_factory
     app.state.cursor_key = cursor_key
+    app.state.monitor = monitor
+    app.state.data_dir = data_dir
+    app.state.tower_id = tower_id
+    app.state.started_at = utcnow()
+    app.state.metrics_registry = build_registry(session_factory, monitor)
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
 
@@ -150,5 +180,7 @@ def create_app(
         """Liveness: the process answers (no authentication)."""
         return Health()
 
-    app.include_router(alarms.router, prefix=API_PREFIX)
+    for module in (alarms, status, cycles, flags, calibrations, admin):
+        app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(metrics.router)
     return app

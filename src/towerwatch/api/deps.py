@@ -1,18 +1,23 @@
 """Request dependencies of the API and their ``Annotated`` aliases.
 
-The app keeps its session factory and cursor key on ``app.state`` (set by ``create_app``);
-nothing here is built at import time.
+The app keeps its session factory, cursor key, monitor and data directory on ``app.state``
+(set by ``create_app``); nothing here is built at import time. Routes list their key
+dependency first, so a caller without a valid key gets 401/403 before anything else.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
+from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 from sqlalchemy.orm import Session, sessionmaker
 
+from towerwatch.monitoring.service import MonitorService
 from towerwatch.storage.apikeys import authenticate, role_at_least
 from towerwatch.storage.models import ROLES, ApiKey
 
@@ -20,6 +25,14 @@ _bearer = HTTPBearer(
     auto_error=False, scheme_name="ApiKey", description="`Authorization: Bearer <api key>`"
 )
 _CHALLENGE = {"WWW-Authenticate": "Bearer"}
+CHALLENGE = _CHALLENGE
+
+
+def input_error(loc: tuple[str, ...], message: str, value: object = None) -> RequestValidationError:
+    """A 422 naming the input at loc (e.g. ("query", "view")) and the reason."""
+    return RequestValidationError(
+        [{"type": "value_error", "loc": loc, "msg": message, "input": value}]
+    )
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -42,10 +55,33 @@ def get_cursor_key(request: Request) -> bytes:
     return key
 
 
+def get_monitor(request: Request) -> MonitorService | None:
+    """The attached surveillance daemon, or None (API over a database only)."""
+    monitor: MonitorService | None = request.app.state.monitor
+    return monitor
+
+
+def require_monitor(request: Request) -> MonitorService:
+    """The attached surveillance daemon; 503 when the API runs without one."""
+    monitor = get_monitor(request)
+    if monitor is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "no surveillance daemon attached")
+    return monitor
+
+
+def get_data_dir(request: Request) -> Path | None:
+    """The tower's data directory (snapshots, reference frames), or None if not configured."""
+    data_dir: Path | None = request.app.state.data_dir
+    return data_dir
+
+
 # scope="function": commit before the response is sent, so a failed commit is a 500, not a
 # silently lost write behind a 200.
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 CursorKeyDep = Annotated[bytes, Depends(get_cursor_key)]
+MonitorDep = Annotated[MonitorService, Depends(require_monitor)]
+OptionalMonitorDep = Annotated[MonitorService | None, Depends(get_monitor)]
+DataDirDep = Annotated[Path | None, Depends(get_data_dir)]
 _Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
@@ -57,6 +93,17 @@ def current_key(session: SessionDep, credentials: _Credentials) -> ApiKey:
     if key is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown or revoked API key", _CHALLENGE)
     return key
+
+
+def key_from_header(
+    session_factory: sessionmaker[Session], authorization: str | None
+) -> ApiKey | None:
+    """The live key an Authorization header names, checked outside the dependency flow."""
+    scheme, token = get_authorization_scheme_param(authorization)
+    if scheme.lower() != "bearer" or not token:
+        return None
+    with session_factory.begin() as session:
+        return authenticate(session, token)
 
 
 def require_role(min_role: str) -> Callable[[ApiKey], ApiKey]:

@@ -1,15 +1,16 @@
-"""Alarm routes: list with filters and keyset pagination, detail, acknowledge."""
+"""Alarm routes: list with filters and keyset pagination, detail, snapshot, acknowledge."""
 
 from __future__ import annotations
 
 import logging
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import AwareDatetime
 
-from towerwatch.api.deps import CursorKeyDep, OperatorKey, SessionDep, ViewerKey
+from towerwatch.api.deps import CursorKeyDep, DataDirDep, OperatorKey, SessionDep, ViewerKey
+from towerwatch.api.files import JPEG_RESPONSE, jpeg_response, read_confined
 from towerwatch.api.schemas import (
     AckRequest,
     Alarm,
@@ -28,6 +29,7 @@ from towerwatch.storage.alarms import (
     get_alarm,
     list_alarms,
 )
+from towerwatch.storage.models import Alarm as AlarmRow
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +92,24 @@ def get_alarm_route(session: SessionDep, _key: ViewerKey, alarm_id: AlarmId) -> 
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no alarm {alarm_id}")
     return AlarmDetail.from_row(row)
+
+
+@router.get(
+    "/{alarm_id}/snapshot",
+    summary="The alarm's annotated snapshot",
+    response_class=Response,
+    responses={**JPEG_RESPONSE, 404: {"description": "no such alarm, or it has no snapshot"}},
+)
+def alarm_snapshot_route(
+    session: SessionDep, _key: ViewerKey, data_dir: DataDirDep, alarm_id: AlarmId
+) -> Response:
+    """The left image of the worst sighting with the top point, the nearest conductor point
+    and the clearance drawn (JPEG); 404 when there is none or its file is gone."""
+    row = session.get(AlarmRow, alarm_id)
+    image = None if row is None else read_confined(data_dir, row.snapshot_path, "snapshot")
+    if image is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no snapshot of alarm {alarm_id}")
+    return jpeg_response(image)
 
 
 @router.post("/{alarm_id}/ack", summary="Acknowledge an alarm", responses=_NOT_FOUND)

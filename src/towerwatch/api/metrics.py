@@ -1,0 +1,130 @@
+"""Prometheus metrics of the tower, evaluated at scrape time (prometheus_client).
+
+Each app builds its own `CollectorRegistry` (nothing global, nothing at import time) holding
+a `TowerCollector`: a few grouped COUNT queries and one `MonitorService.status()` call per
+scrape, so a scrape stays cheap however many alarms and cycles the database holds.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+
+from prometheus_client import CollectorRegistry, ProcessCollector
+from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+from sqlalchemy import func, select
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
+
+from towerwatch.monitoring.service import MonitorError, MonitorService
+from towerwatch.storage.cycles import CYCLE_OUTCOMES, last_cycle_per_view
+from towerwatch.storage.models import ALARM_KINDS, SEVERITIES, Alarm, Cycle
+
+logger = logging.getLogger(__name__)
+
+
+class TowerCollector(Collector):
+    """Alarm, cycle, camera and view gauges read from the database and the daemon."""
+
+    def __init__(
+        self, session_factory: sessionmaker[Session], monitor: MonitorService | None
+    ) -> None:
+        self._session_factory = session_factory
+        self._monitor = monitor
+
+    def collect(self) -> Iterator[Metric]:
+        """The metric families of one scrape."""
+        views = self._monitor.view_names() if self._monitor is not None else []
+        yield from self._database_families(views)
+        if self._monitor is not None:
+            yield from self._monitor_families()
+
+    def _database_families(self, views: list[str]) -> Iterator[Metric]:
+        up = GaugeMetricFamily("towerwatch_database_up", "1 if the database answered this scrape.")
+        alarms = GaugeMetricFamily(
+            "towerwatch_alarms_active", "Active alarms.", labels=["kind", "severity"]
+        )
+        # A gauge although named _total: retention deletes old cycles, so the count can fall.
+        cycles = GaugeMetricFamily(
+            "towerwatch_cycles_total",
+            "Finished cycles kept in the database (retention removes old ones).",
+            labels=["view", "outcome"],
+        )
+        last = GaugeMetricFamily(
+            "towerwatch_last_cycle_timestamp_seconds",
+            "Unix time the view's newest cycle finished (started, while it runs).",
+            labels=["view"],
+        )
+        try:
+            with self._session_factory() as session:
+                alarm_counts = session.execute(
+                    select(Alarm.kind, Alarm.severity, func.count())
+                    .where(Alarm.active.is_(True))
+                    .group_by(Alarm.kind, Alarm.severity)
+                ).all()
+                cycle_counts = session.execute(
+                    select(Cycle.view, Cycle.outcome, func.count())
+                    .where(Cycle.outcome.is_not(None))
+                    .group_by(Cycle.view, Cycle.outcome)
+                ).all()
+                newest = last_cycle_per_view(session)  # by max(id): an index-only lookup
+        except SQLAlchemyError as exc:
+            logger.warning("metrics: database query failed: %s", type(exc).__name__)
+            up.add_metric([], 0.0)
+            yield up
+            return
+        up.add_metric([], 1.0)
+        yield up
+        # Every combination is exported, zeros included, so series do not vanish.
+        by_kind = {(kind, severity): 0 for kind in ALARM_KINDS for severity in SEVERITIES}
+        by_kind.update({(kind, severity): n for kind, severity, n in alarm_counts})
+        for (kind, severity), n in sorted(by_kind.items()):
+            alarms.add_metric([kind, severity], float(n))
+        yield alarms
+        by_outcome = {(view, outcome): 0 for view in views for outcome in CYCLE_OUTCOMES}
+        by_outcome.update({(view, str(outcome)): n for view, outcome, n in cycle_counts})
+        for (view, outcome), n in sorted(by_outcome.items()):
+            cycles.add_metric([view, outcome], float(n))
+        yield cycles
+        for view, cycle in sorted(newest.items()):
+            stamp = cycle.finished or cycle.started
+            last.add_metric([view], stamp.timestamp())
+        yield last
+
+    def _monitor_families(self) -> Iterator[Metric]:
+        assert self._monitor is not None
+        try:
+            status = self._monitor.status()
+        except MonitorError as exc:
+            logger.warning("metrics: daemon status unavailable: %s", exc)
+            return
+        online = GaugeMetricFamily(
+            "towerwatch_camera_online", "1 if the camera answers and streams.", labels=["camera"]
+        )
+        for camera in status.cameras:
+            online.add_metric([camera.name], 1.0 if camera.online else 0.0)
+        yield online
+        running = GaugeMetricFamily(
+            "towerwatch_view_running", "1 while a cycle or capture holds the view.", labels=["view"]
+        )
+        pending = GaugeMetricFamily(
+            "towerwatch_flags_pending",
+            "Flagged points waiting for the view's next cycle.",
+            labels=["view"],
+        )
+        for view in status.views:
+            running.add_metric([view.name], 1.0 if view.running else 0.0)
+            pending.add_metric([view.name], float(view.pending_flags))
+        yield running
+        yield pending
+
+
+def build_registry(
+    session_factory: sessionmaker[Session], monitor: MonitorService | None
+) -> CollectorRegistry:
+    """A fresh registry with the tower's collector and this process's CPU/memory metrics."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(TowerCollector(session_factory, monitor))
+    ProcessCollector(registry=registry)
+    return registry

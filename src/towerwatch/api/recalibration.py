@@ -1,0 +1,185 @@
+"""Recalibration as the admin API does it: upload a survey, then activate with fresh references.
+
+Upload: parse and calibrate the survey (CPU work, seconds at most), store the calibration
+document inactive. Activate: the daemon captures the frames and PTZ poses of both cameras
+where they stand, the frames become PNG files under data_dir, the calibration becomes the
+view's active one, and the daemon drops its cached copy. A failure at any step leaves the
+previously active calibration active.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy.orm import Session
+
+from towerwatch.fileio import write_atomic
+from towerwatch.formats.calibration_file import calibration_from_dict, calibration_to_dict
+from towerwatch.formats.survey_file import survey_from_dict
+from towerwatch.geometry.calibrate import CalibrateOptions, Method, calibrate_survey
+from towerwatch.geometry.calibration import StereoCalibration
+from towerwatch.geometry.errors import GeometryError, one_line
+from towerwatch.monitoring.service import MonitorError, MonitorService, ReferenceCapture
+from towerwatch.storage.calibrations import (
+    CalibrationNotFound,
+    activate_calibration,
+    add_calibration,
+    get_calibration,
+)
+from towerwatch.storage.models import Calibration, utcnow
+
+logger = logging.getLogger(__name__)
+
+REFERENCE_DIR = "calibrations"
+SIDES = ("left", "right")
+
+
+class SurveyRejected(ValueError):
+    """The survey cannot be calibrated; the message is the one-line reason."""
+
+
+class ActivationFailed(RuntimeError):
+    """The reference frames could not be kept (unusable images, disk write failed)."""
+
+
+class CalibrationUnusable(ValueError):
+    """The stored calibration cannot serve the cameras as they are (bad document, frame size)."""
+
+
+def calibrate_upload(document: Any, method: Method, regulate_focal: bool) -> StereoCalibration:
+    """Parse and calibrate a survey document (GCS); SurveyRejected with the reason if it can't."""
+    try:
+        survey = survey_from_dict(document)
+        options = CalibrateOptions(method=method, regulate_focal=regulate_focal)
+        return calibrate_survey(survey, options)
+    except GeometryError as exc:
+        raise SurveyRejected(one_line(str(exc))) from exc
+    except (np.linalg.LinAlgError, cv2.error) as exc:
+        # Degenerate input the geometry checks let through (e.g. a zero lab K): still the
+        # survey's fault, so a 422, but logged so the missing check gets added.
+        logger.warning("survey passed validation but failed in %s: %s", type(exc).__name__, exc)
+        raise SurveyRejected(one_line(f"calibration failed: {exc}", 300)) from exc
+
+
+def store_upload(
+    session: Session, view: str, cal: StereoCalibration, who: str, at: datetime
+) -> Calibration:
+    """Store a calibration inactive; its rms_px column is the worse camera's RMS (pixels)."""
+    rms = [value for value in cal.rms_px().values() if value is not None]
+    return add_calibration(
+        session,
+        view,
+        document=calibration_to_dict(cal),
+        method=cal.method,
+        rms_px=max(rms) if rms else None,
+        who=who,
+        at=at,
+    )
+
+
+def reference_path(calibration_id: int, side: str) -> str:
+    """Where a calibration's reference frame lives, relative to data_dir.
+
+    >>> reference_path(12, "left")
+    'calibrations/cal-12.left.png'
+    """
+    return f"{REFERENCE_DIR}/cal-{calibration_id}.{side}.png"
+
+
+def _png(image: Any, side: str) -> bytes:
+    if (
+        not isinstance(image, np.ndarray)
+        or image.dtype != np.uint8
+        or image.ndim not in (2, 3)
+        or image.size == 0
+        or (image.ndim == 3 and image.shape[2] not in (1, 3, 4))
+    ):
+        raise ActivationFailed(f"the {side} reference capture is not an 8-bit image")
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise ActivationFailed(f"the {side} reference frame could not be encoded as PNG")
+    return encoded.tobytes()
+
+
+def _check_size(image: NDArray[np.uint8], side: str, cal: StereoCalibration, cal_id: int) -> None:
+    width, height = cal.image_size
+    if image.shape[:2] != (height, width):
+        raise CalibrationUnusable(
+            f"the {side} camera delivers {image.shape[1]}x{image.shape[0]} frames; "
+            f"calibration {cal_id} is for {width}x{height}"
+        )
+
+
+def write_reference_frames(
+    data_dir: Path, calibration_id: int, cal: StereoCalibration, capture: ReferenceCapture
+) -> dict[str, str]:
+    """Write both captured frames as PNG (atomically); their paths relative to data_dir.
+
+    ActivationFailed if a frame is not an image or cannot be written; CalibrationUnusable if
+    its size is not the calibration's.
+    """
+    encoded: dict[str, bytes] = {}
+    for side in SIDES:
+        image = capture.images.get(side)
+        encoded[side] = _png(image, side)
+        _check_size(image, side, cal, calibration_id)  # type: ignore[arg-type]
+    paths: dict[str, str] = {}
+    for side in SIDES:
+        paths[side] = reference_path(calibration_id, side)
+        try:
+            write_atomic(data_dir / paths[side], encoded[side])
+        except OSError as exc:
+            raise ActivationFailed(
+                f"cannot write the {side} reference frame: {exc.strerror or exc}"
+            ) from exc
+    return paths
+
+
+def activate_with_references(
+    session: Session,
+    monitor: MonitorService,
+    data_dir: Path,
+    calibration_id: int,
+    who: str,
+) -> Calibration:
+    """Capture references, store them, activate the calibration, tell the daemon.
+
+    Raises CalibrationNotFound, CalibrationUnusable, the monitor's UnknownView / CycleBusy /
+    CaptureFailed, or ActivationFailed; in each case nothing is activated. Commits the
+    session twice: before blocking on the cameras (so the request holds no database lock
+    meanwhile), and after the activation (so the daemon reloads the new calibration, not
+    the old one).
+    """
+    row = get_calibration(session, calibration_id)
+    if row is None:
+        raise CalibrationNotFound(calibration_id)
+    try:
+        cal = calibration_from_dict(row.document)
+    except GeometryError as exc:
+        raise CalibrationUnusable(f"calibration {calibration_id}: {exc}") from exc
+    view = row.view
+    session.commit()
+    capture = monitor.capture_reference(view)
+    paths = write_reference_frames(data_dir, calibration_id, cal, capture)
+    activated = activate_calibration(
+        session,
+        calibration_id,
+        ptz_poses=capture.ptz_poses,
+        reference_left_path=paths["left"],
+        reference_right_path=paths["right"],
+        who=who,
+        at=utcnow(),
+    )
+    session.commit()
+    try:
+        monitor.calibration_changed(view)
+    except MonitorError as exc:  # the activation is committed: report it, not this
+        logger.error("view %s: daemon not told of calibration %d: %s", view, calibration_id, exc)
+    logger.info("view %s: calibration %d active, references in %s", view, calibration_id, paths)
+    return activated

@@ -1,0 +1,208 @@
+"""Admin routes: upload a survey (calibrate, store inactive), activate a calibration with
+fresh reference frames, run a cycle now."""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, HTTPException, Path, Query, status
+
+from towerwatch.api.deps import (
+    AdminKey,
+    DataDirDep,
+    MonitorDep,
+    OptionalMonitorDep,
+    SessionDep,
+    input_error,
+)
+from towerwatch.api.recalibration import (
+    ActivationFailed,
+    CalibrationUnusable,
+    SurveyRejected,
+    activate_with_references,
+    calibrate_upload,
+    store_upload,
+)
+from towerwatch.api.schemas import (
+    MAX_ROW_ID,
+    VIEW_NAME_PATTERN,
+    CalibrationDetail,
+    CalibrationMethod,
+    CalibrationUploaded,
+    CycleDetail,
+    CycleRunRequest,
+)
+from towerwatch.monitoring.service import (
+    CaptureFailed,
+    CycleBusy,
+    MonitorError,
+    MonitorService,
+    UnknownView,
+)
+from towerwatch.storage.audit import record_audit
+from towerwatch.storage.calibrations import CalibrationNotFound
+from towerwatch.storage.cycles import get_cycle
+from towerwatch.storage.models import utcnow
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/admin", tags=["admin"])
+
+CalibrationId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="calibration id")]
+_NO_DAEMON: dict[int | str, dict[str, Any]] = {
+    503: {"description": "no daemon attached, or the cameras could not deliver"}
+}
+SURVEY_BODY = Body(
+    description="A survey file (towerwatch.survey/1): image_size and the pole markers' GCS "
+    "positions with their pixels in each image.",
+    examples=[
+        {
+            "format": "towerwatch.survey/1",
+            "image_size": [1920, 1080],
+            "points": [
+                {
+                    "id": "P11.1",
+                    "pole": "P11",
+                    "xyz": [-10.0, 75.0, 1.0],
+                    "left": [812.4, 533.1],
+                    "right": [640.2, 531.9],
+                }
+            ],
+        }
+    ],
+)
+
+
+def _upload_view(view: str | None, monitor: MonitorService | None) -> str:
+    """The view an upload is for: given, or the daemon's only view; 422 otherwise."""
+    if monitor is None:
+        if view is None:
+            raise input_error(("query", "view"), "view is required (no daemon attached)")
+        return view
+    names = monitor.view_names()
+    if view is None:
+        if len(names) == 1:
+            return names[0]
+        raise input_error(("query", "view"), f"view is required: the daemon has {len(names)} views")
+    if view not in names:
+        known = ", ".join(names) or "none"
+        raise input_error(("query", "view"), f"unknown view (configured: {known})", view)
+    return view
+
+
+@router.post(
+    "/calibrations",
+    status_code=status.HTTP_201_CREATED,
+    summary="Calibrate a survey and store the result inactive",
+    responses={422: {"description": "the survey cannot be calibrated; detail says why"}},
+)
+def upload_calibration_route(
+    key: AdminKey,
+    session: SessionDep,
+    monitor: OptionalMonitorDep,
+    survey: Annotated[dict[str, Any], SURVEY_BODY],
+    view: Annotated[
+        str | None,
+        Query(pattern=VIEW_NAME_PATTERN, description="required unless the daemon has one view"),
+    ] = None,
+    method: CalibrationMethod = "resection",
+    regulate_focal: Annotated[
+        bool, Query(description="the paper's focal-length regulation loop")
+    ] = False,
+) -> CalibrationUploaded:
+    """The new calibration (inactive) with its residuals; 422 with the reason if it fails.
+
+    Nothing is stored when the survey cannot calibrate; the active calibration never changes
+    here (activate it with POST /admin/calibrations/{id}/activate).
+    """
+    target_view = _upload_view(view, monitor)
+    session.commit()  # end the key lookup's transaction: hold no lock during CPU work
+    try:
+        cal = calibrate_upload(survey, method, regulate_focal)
+    except SurveyRejected as exc:
+        logger.info("view %s: survey upload by %s rejected: %s", target_view, key.name, exc)
+        raise input_error(("body",), str(exc)) from exc
+    row = store_upload(session, target_view, cal, who=key.name, at=utcnow())
+    return CalibrationUploaded.from_row(row)
+
+
+@router.post(
+    "/calibrations/{calibration_id}/activate",
+    summary="Capture reference frames and make the calibration its view's active one",
+    responses={
+        404: {"description": "no calibration has this id"},
+        409: {
+            "description": "the view is busy or not configured, the calibration document is "
+            "unusable, or the cameras' frame size is not the calibration's"
+        },
+        **_NO_DAEMON,
+    },
+)
+def activate_calibration_route(
+    key: AdminKey,
+    session: SessionDep,
+    monitor: MonitorDep,
+    data_dir: DataDirDep,
+    calibration_id: CalibrationId,
+) -> CalibrationDetail:
+    """Record the cameras' current frames and PTZ poses with the calibration, activate it.
+
+    The cameras are not moved: point them at the view's presets first. On any failure the
+    previously active calibration stays active.
+    """
+    if data_dir is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "no data directory configured")
+    try:
+        row = activate_with_references(session, monitor, data_dir, calibration_id, key.name)
+    except CalibrationNotFound as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no calibration {calibration_id}") from exc
+    except UnknownView as exc:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, f"the daemon has no view of calibration {calibration_id}"
+        ) from exc
+    except CalibrationUnusable as exc:
+        logger.warning("calibration %d not activated: %s", calibration_id, exc)
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except CycleBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+    except (CaptureFailed, ActivationFailed, MonitorError) as exc:
+        logger.warning("calibration %d not activated: %s", calibration_id, exc)
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    return CalibrationDetail.from_row(row)
+
+
+@router.post(
+    "/cycles",
+    summary="Run a surveillance cycle of a view now and wait for it",
+    responses={
+        404: {"description": "no view has this name"},
+        409: {"description": "the view is in a cycle right now"},
+        **_NO_DAEMON,
+    },
+)
+def run_cycle_route(
+    key: AdminKey, session: SessionDep, monitor: MonitorDep, body: CycleRunRequest
+) -> CycleDetail:
+    """The finished cycle with its measurements; audited as "cycle.run"."""
+    session.commit()  # hold no database lock while the cycle writes from its own thread
+    try:
+        cycle_id = monitor.run_cycle_now(body.view)
+    except UnknownView as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {body.view}") from exc
+    except CycleBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+    except MonitorError as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    row = get_cycle(session, cycle_id)
+    if row is None:
+        logger.error("view %s: the daemon ran cycle %d but it is not stored", body.view, cycle_id)
+        raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, f"cycle {cycle_id} not stored")
+    record_audit(
+        session,
+        key.name,
+        "cycle.run",
+        f"cycle:{cycle_id}",
+        {"view": body.view, "outcome": row.outcome},
+    )
+    return CycleDetail.from_row(row)

@@ -1,0 +1,57 @@
+"""The tower's status: cameras and view schedules from the daemon, cycles and calibrations
+from the database."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import APIRouter, HTTPException, Request, status
+
+from towerwatch.api.deps import OptionalMonitorDep, SessionDep, ViewerKey
+from towerwatch.api.schemas import CameraStatus, DatabaseStatus, Status, ViewStatus
+from towerwatch.monitoring.service import MonitorError, ViewRuntime
+from towerwatch.storage.calibrations import active_calibrations
+from towerwatch.storage.cycles import last_cycle_per_view
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(tags=["status"])
+
+
+@router.get("/status", summary="Cameras, views, last cycles and active calibrations")
+def status_route(
+    _key: ViewerKey, session: SessionDep, monitor: OptionalMonitorDep, request: Request
+) -> Status:
+    """The daemon's live state (if one is attached) joined with what the database holds.
+
+    Without a daemon the views are those the database knows (cycles or active calibrations),
+    and their schedule fields are null.
+    """
+    tower_id: str = request.app.state.tower_id
+    started_at = request.app.state.started_at
+    cameras: list[CameraStatus] = []
+    runtimes: dict[str, ViewRuntime] = {}
+    if monitor is not None:
+        try:
+            live = monitor.status()
+        except MonitorError as exc:
+            raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+        tower_id = live.tower_id or tower_id
+        started_at = live.started_at
+        cameras = [CameraStatus.from_health(camera) for camera in live.cameras]
+        runtimes = {view.name: view for view in live.views}
+    last = last_cycle_per_view(session)
+    active = active_calibrations(session)
+    names = list(runtimes) if monitor is not None else sorted(set(last) | set(active))
+    views = [
+        ViewStatus.build(name, runtimes.get(name), last.get(name), active.get(name))
+        for name in names
+    ]
+    return Status(
+        tower_id=tower_id,
+        started_at=started_at,
+        monitor=monitor is not None,
+        cameras=cameras,
+        views=views,
+        database=DatabaseStatus(ok=True),
+    )
