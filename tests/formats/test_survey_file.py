@@ -563,3 +563,31 @@ def test_one_junk_field_in_a_real_document(valid_doc: dict[str, Any], data: st.D
         assert str(exc)
         return
     _check_survey(s)
+
+
+@pytest.mark.parametrize(
+    ("K", "message"),
+    [
+        ([[0, 0, 960], [0, 0, 540], [0, 0, 1]], "focal length fx"),
+        ([[1e9, 0, 960], [0, 1e9, 540], [0, 0, 1]], "focal length fx"),
+        ([[5000, 0, 960], [0, 5000, 540], [0, 0, 0]], "not a camera matrix"),
+        ([[5000, 0, 960], [3, 5000, 540], [0, 0, 1]], "not a camera matrix"),
+        ([[5000, 4000, 960], [0, 5000, 540], [0, 0, 1]], "skew"),
+    ],
+)
+def test_implausible_lab_intrinsics_are_refused_by_name(
+    valid_doc: dict[str, Any], K: list[list[float]], message: str
+) -> None:
+    doc = copy.deepcopy(valid_doc)
+    doc["intrinsics"] = {"left": {"K": K, "dist": [0, 0, 0, 0, 0]}}
+    with pytest.raises(InputError, match=message) as err:
+        survey_from_dict(doc)
+    assert "intrinsics.left.K" in str(err.value)
+
+
+def test_implausible_lab_distortion_is_refused(valid_doc: dict[str, Any]) -> None:
+    doc = copy.deepcopy(valid_doc)
+    K = [[5000, 0, 960], [0, 5000, 540], [0, 0, 1]]
+    doc["intrinsics"] = {"left": {"K": K, "dist": [1e6, 0, 0, 0, 0]}}
+    with pytest.raises(InputError, match="dist"):
+        survey_from_dict(doc)

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from towerwatch.formats.values import parse_matrix, parse_vector
+from towerwatch.formats.values import parse_camera_matrix, parse_matrix, parse_vector
 from towerwatch.geometry.calibration import CameraFit, RegulationStep, StereoCalibration
 from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.errors import InputError
@@ -66,7 +66,7 @@ def _camera_from_dict(d: Any, side: str) -> tuple[Camera, CameraFit | None]:
     for key in ("K", "dist", "R", "t"):
         if key not in d:
             raise InputError(f"calibration.{side}: missing {key!r}")
-    K = parse_matrix(d["K"], (3, 3), f"calibration.{side}.K")
+    K = parse_camera_matrix(d["K"], f"calibration.{side}.K")
     dist_raw = d["dist"]
     if not isinstance(dist_raw, list) or not 4 <= len(dist_raw) <= 5:
         raise InputError(f"calibration.{side}.dist: expected 4 or 5 coefficients")
@@ -77,19 +77,24 @@ def _camera_from_dict(d: Any, side: str) -> tuple[Camera, CameraFit | None]:
         cam = Camera(K, dist, R, t)
     except InputError as exc:
         raise InputError(f"calibration.{side}: {exc}") from None
-    fit = None
-    if "rms_px" in d:
-        cov = d.get("covariance")
-        fit = CameraFit(
-            rms_px=float(d["rms_px"]),
-            residuals_px={
-                k: (float(v[0]), float(v[1])) for k, v in d.get("residuals_px", {}).items()
-            },
-            sigma_px=None if d.get("sigma_px") is None else float(d["sigma_px"]),
-            param_names=tuple(cov["params"]) if cov else (),
-            covariance=np.asarray(cov["matrix"], dtype=np.float64) if cov else None,
-        )
+    try:
+        fit = _fit_from_dict(d)
+    except (TypeError, ValueError, KeyError, IndexError) as exc:
+        raise InputError(f"calibration.{side}: malformed fit diagnostics ({exc})") from None
     return cam, fit
+
+
+def _fit_from_dict(d: dict[str, Any]) -> CameraFit | None:
+    if "rms_px" not in d:
+        return None
+    cov = d.get("covariance")
+    return CameraFit(
+        rms_px=float(d["rms_px"]),
+        residuals_px={k: (float(v[0]), float(v[1])) for k, v in d.get("residuals_px", {}).items()},
+        sigma_px=None if d.get("sigma_px") is None else float(d["sigma_px"]),
+        param_names=tuple(cov["params"]) if cov else (),
+        covariance=np.asarray(cov["matrix"], dtype=np.float64) if cov else None,
+    )
 
 
 def calibration_from_dict(d: Any) -> StereoCalibration:
@@ -108,10 +113,15 @@ def calibration_from_dict(d: Any) -> StereoCalibration:
     frame = d.get("frame", "gcs")
     if frame not in ("gcs", "wcs"):
         raise InputError(f"calibration.frame must be 'gcs' or 'wcs', got {frame!r}")
-    reg = tuple(
-        RegulationStep(int(s["iteration"]), float(s["k"]), float(s["fl_px"]), float(s["fr_px"]))
-        for s in d.get("regulation", [])
-    )
+    try:
+        reg = tuple(
+            RegulationStep(int(s["iteration"]), float(s["k"]), float(s["fl_px"]), float(s["fr_px"]))
+            for s in d.get("regulation", [])
+        )
+        outliers = tuple(str(i) for i in d.get("outliers", []))
+        extras = dict(d.get("extras", {}))
+    except (TypeError, ValueError, KeyError, IndexError) as exc:
+        raise InputError(f"calibration: malformed regulation, outliers or extras ({exc})") from None
     return StereoCalibration(
         image_size=(int(size[0]), int(size[1])),
         left=left,
@@ -119,7 +129,7 @@ def calibration_from_dict(d: Any) -> StereoCalibration:
         frame=frame,
         method=str(d.get("method", "manual")),
         fits=fits,
-        outliers=tuple(d.get("outliers", [])),
+        outliers=outliers,
         regulation=reg,
-        extras=dict(d.get("extras", {})),
+        extras=extras,
     )

@@ -6,19 +6,22 @@ from typing import Any
 
 import numpy as np
 
-from towerwatch.formats.values import parse_matrix, parse_positive, parse_vector
+from towerwatch.formats.values import parse_camera_matrix, parse_positive, parse_vector
 from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.survey import Intrinsics, Survey, SurveyPoint
 
 SURVEY_FORMAT = "towerwatch.survey/1"
+MAX_DISTORTION = 100.0
 
 
 def intrinsics_from_dict(d: Any, where: str) -> Intrinsics:
     """Lab intrinsics {"K": 3x3, "dist": [5], optional "sigma_f_px", "sigma_c_px"}."""
     if not isinstance(d, dict) or "K" not in d:
         raise InputError(f"{where}: expected an object with K (and dist)")
-    K = parse_matrix(d["K"], (3, 3), f"{where}.K")
+    K = parse_camera_matrix(d["K"], f"{where}.K")
     dist = np.asarray(parse_vector(d.get("dist", [0, 0, 0, 0, 0]), 5, f"{where}.dist"))
+    if np.max(np.abs(dist)) > MAX_DISTORTION:
+        raise InputError(f"{where}.dist: coefficients beyond ±{MAX_DISTORTION:g} are implausible")
     sf, sc = d.get("sigma_f_px"), d.get("sigma_c_px")
     return Intrinsics(
         K,

@@ -55,3 +55,25 @@ def parse_positive(value: Any, where: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise InputError(f"{where}: must be a positive number, got {v}")
     return v
+
+
+MAX_FOCAL_PX = 1e6
+
+
+def parse_camera_matrix(value: Any, where: str) -> np.ndarray:
+    """A pinhole K: [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with 0 < fx, fy < 1e6 pixels."""
+    K = parse_matrix(value, (3, 3), where)
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise InputError(
+            f"{where}: not a camera matrix (expected rows [.., .., ..], [0, .., ..], [0, 0, 1])"
+        )
+    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not 0 < f < MAX_FOCAL_PX:
+            raise InputError(
+                f"{where}: focal length {name} = {f:g} px is not in (0, {MAX_FOCAL_PX:g})"
+            )
+    if abs(K[0, 1]) > 0.1 * K[0, 0]:
+        raise InputError(f"{where}: skew {K[0, 1]:g} is implausibly large")
+    if max(abs(K[0, 2]), abs(K[1, 2])) > MAX_FOCAL_PX:
+        raise InputError(f"{where}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) is implausible")
+    return K
