@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,10 +21,12 @@ from numpy.typing import NDArray
 from towerwatch.capture.errors import CaptureError
 from towerwatch.geometry.camera import Camera
 from towerwatch.vision.registration import (
+    ReferenceFeatures,
     Registration,
     RegistrationParams,
     correct_extrinsics,
     estimate_rotation,
+    prepare_reference,
 )
 
 logger = logging.getLogger(__name__)
@@ -57,6 +60,20 @@ class ReferenceFrame:
     camera: Camera
     image: NDArray[np.uint8]
     mask: NDArray[np.uint8] | None = None
+    _features: dict[RegistrationParams, ReferenceFeatures] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
+    _lock: threading.Lock = field(
+        default_factory=threading.Lock, init=False, repr=False, compare=False
+    )
+
+    def features(self, params: RegistrationParams | None = None) -> ReferenceFeatures:
+        """Corners of this reference for `params`, computed on first use."""
+        p = params if params is not None else RegistrationParams()
+        with self._lock:
+            if p not in self._features:
+                self._features[p] = prepare_reference(self.image, self.mask, p)
+            return self._features[p]
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,7 +91,10 @@ def reregister(
 ) -> Reregistered:
     """The reference camera turned by the drift seen in `current`; CameraMoved when refused."""
     cam = reference.camera
-    reg = estimate_rotation(reference.image, current, cam.K, cam.dist, reference.mask, params)
+    prepared = reference.features(params)
+    reg = estimate_rotation(
+        reference.image, current, cam.K, cam.dist, reference.mask, params, prepared=prepared
+    )
     if not reg.ok:
         raise CameraMoved(reference.name, reg.angle_deg, reg.residual_px, reg.reason)
     logger.info(

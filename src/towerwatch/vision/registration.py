@@ -129,30 +129,79 @@ def _refusal(
     return Registration(False, reason, R_out, angle, residual_px, inliers, tracked, sigma_deg)
 
 
-def _coarse_shift(ref: Image, cur: Image) -> tuple[float, float]:
-    """Whole-image shift (du, dv) of `cur` against `ref` in pixels, by phase correlation."""
-    scale = 4
-    a = cv2.resize(ref, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA)
-    b = cv2.resize(cur, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA)
-    window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-    (du, dv), _ = cv2.phaseCorrelate(a.astype(np.float32), b.astype(np.float32), window)
-    return float(du) * scale, float(dv) * scale
+_COARSE_SCALE = 4
 
 
-def _track(
-    ref: Image, cur: Image, mask: Image | None, params: RegistrationParams
-) -> tuple[Array, Array, int]:
-    """(reference pixels, current pixels, corners found) of corners tracked both ways."""
-    eig = cv2.cornerMinEigenVal(ref, 7, ksize=3)
-    usable = (eig > params.min_corner_eig).astype(np.uint8)
-    if mask is not None:
-        usable &= (mask > 0).astype(np.uint8)
-    found = cv2.goodFeaturesToTrack(
-        ref, params.max_corners, 1e-4, params.min_distance_px, mask=usable, blockSize=7
+@dataclass(frozen=True, eq=False)
+class ReferenceFeatures:
+    """What registration needs of a reference frame, computed once and reused every cycle.
+
+    The reference does not change between cycles, so its gray image, and its corners are
+    prepared once (`prepare_reference`) instead of per capture.
+    """
+
+    gray: Image
+    corners: NDArray[np.float32]  # (N, 1, 2) reference pixels
+    coarse: NDArray[np.float32]  # downscaled gray for the phase-correlation seed
+    window: NDArray[np.float32]
+    params: RegistrationParams
+
+
+def _coarse(gray: Image) -> NDArray[np.float32]:
+    small = cv2.resize(
+        gray, None, fx=1 / _COARSE_SCALE, fy=1 / _COARSE_SCALE, interpolation=cv2.INTER_AREA
     )
-    if found is None:
+    out: NDArray[np.float32] = small.astype(np.float32)
+    return out
+
+
+def prepare_reference(
+    reference: NDArray[np.generic],
+    mask: NDArray[np.generic] | None = None,
+    params: RegistrationParams | None = None,
+) -> ReferenceFeatures:
+    """Gray image and corners of a reference frame (mask nonzero = usable)."""
+    p = params if params is not None else RegistrationParams()
+    ref = _gray(reference, "reference")
+    m = None
+    if mask is not None:
+        m = _gray(
+            np.asarray(mask).astype(np.uint8) * 255 if np.asarray(mask).dtype == bool else mask,
+            "mask",
+        )
+        if m.shape != ref.shape:
+            raise ValueError(f"mask is {m.shape}, frames are {ref.shape}")
+    eig = cv2.cornerMinEigenVal(ref, 7, ksize=3)
+    usable = (eig > p.min_corner_eig).astype(np.uint8)
+    if m is not None:
+        usable &= (m > 0).astype(np.uint8)
+    found = cv2.goodFeaturesToTrack(
+        ref, p.max_corners, 1e-4, p.min_distance_px, mask=usable, blockSize=7
+    )
+    corners = (
+        np.zeros((0, 1, 2), np.float32)
+        if found is None
+        else found.reshape(-1, 1, 2).astype(np.float32)
+    )
+    coarse = _coarse(ref)
+    window = np.asarray(
+        cv2.createHanningWindow((coarse.shape[1], coarse.shape[0]), cv2.CV_32F), dtype=np.float32
+    )
+    return ReferenceFeatures(ref, corners, coarse, window, p)
+
+
+def _coarse_shift(ref: ReferenceFeatures, cur: Image) -> tuple[float, float]:
+    """Whole-image shift (du, dv) of `cur` against the reference in pixels, by phase correlation."""
+    (du, dv), _ = cv2.phaseCorrelate(ref.coarse, _coarse(cur), ref.window)
+    return float(du) * _COARSE_SCALE, float(dv) * _COARSE_SCALE
+
+
+def _track(ref: ReferenceFeatures, cur: Image) -> tuple[Array, Array, int]:
+    """(reference pixels, current pixels, corners found) of corners tracked both ways."""
+    params = ref.params
+    if len(ref.corners) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), 0
-    p_ref = found.reshape(-1, 1, 2).astype(np.float32)
+    p_ref = ref.corners
     du, dv = _coarse_shift(ref, cur)
     guess = p_ref + np.array([du, dv], dtype=np.float32)
     win = (params.window_px, params.window_px)
@@ -160,14 +209,28 @@ def _track(
     flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     levels = params.pyramid_levels
     p_cur, st1, _ = cv2.calcOpticalFlowPyrLK(
-        ref, cur, p_ref, guess.copy(), winSize=win, maxLevel=levels, criteria=crit, flags=flags
+        ref.gray,
+        cur,
+        p_ref,
+        guess.copy(),
+        winSize=win,
+        maxLevel=levels,
+        criteria=crit,
+        flags=flags,
     )
     p_back, st2, _ = cv2.calcOpticalFlowPyrLK(
-        cur, ref, p_cur, p_ref.copy(), winSize=win, maxLevel=levels, criteria=crit, flags=flags
+        cur,
+        ref.gray,
+        p_cur,
+        p_ref.copy(),
+        winSize=win,
+        maxLevel=levels,
+        criteria=crit,
+        flags=flags,
     )
     p_cur, p_back = np.asarray(p_cur), np.asarray(p_back)
     fb = np.linalg.norm((p_back - p_ref).reshape(-1, 2), axis=1)
-    h, w = ref.shape
+    h, w = ref.gray.shape
     inside = np.all((p_cur.reshape(-1, 2) >= 0) & (p_cur.reshape(-1, 2) <= [w - 1, h - 1]), axis=1)
     good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < params.max_forward_backward_px)
     good &= inside
@@ -230,27 +293,22 @@ def estimate_rotation(
     dist: Array | None = None,
     mask: NDArray[np.generic] | None = None,
     params: RegistrationParams | None = None,
+    prepared: ReferenceFeatures | None = None,
 ) -> Registration:
     """Rotation R_delta (x_cam_cur = R_delta x_cam_ref) between two frames of one camera.
 
     `K` and `dist` are the camera's intrinsics (pixels; OpenCV's 5 coefficients); `mask`
-    (same size, nonzero = usable) marks static background in the reference frame.
+    (same size, nonzero = usable) marks static background in the reference frame. `prepared`
+    (from `prepare_reference` with the same reference, mask and params) saves recomputing it.
     """
     p = params if params is not None else RegistrationParams()
-    ref, cur = _gray(reference, "reference"), _gray(current, "current")
-    if ref.shape != cur.shape:
-        raise ValueError(f"frames differ in size: {ref.shape} and {cur.shape}")
-    m = None
-    if mask is not None:
-        m = _gray(
-            np.asarray(mask).astype(np.uint8) * 255 if np.asarray(mask).dtype == bool else mask,
-            "mask",
-        )
-        if m.shape != ref.shape:
-            raise ValueError(f"mask is {m.shape}, frames are {ref.shape}")
+    ref = prepared if prepared is not None else prepare_reference(reference, mask, p)
+    cur = _gray(current, "current")
+    if ref.gray.shape != cur.shape:
+        raise ValueError(f"frames differ in size: {ref.gray.shape} and {cur.shape}")
     K = np.asarray(K, dtype=np.float64)
     cam = Camera(K, np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64))
-    uv_ref, uv_cur, found = _track(ref, cur, m, p)
+    uv_ref, uv_cur, found = _track(ref, cur)
     if found < p.min_inliers:
         return _refusal(
             f"featureless frame: {found} textured corners in the reference "
