@@ -44,6 +44,7 @@ class Candidate:
     object_class: str = "other"
     source: str = "detector"  # "operator", "ml:<name>", "baseline", ...
     score: float | None = None
+    sigma_px: float | None = None  # 1-sigma of the pixel pair, when the source estimated it
 
     def __post_init__(self) -> None:
         if (self.uv_left is None) == (self.box_left is None):
@@ -57,6 +58,8 @@ class Candidate:
                 raise ValueError(f"box_left must have u0 < u1 and v0 < v1, got {self.box_left}")
         if self.uv_right is not None:
             _finite(self.uv_right, "uv_right")
+        if self.sigma_px is not None and not (math.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise ValueError(f"sigma_px must be a positive number, got {self.sigma_px}")
 
     @property
     def top_uv_left(self) -> tuple[float, float]:

@@ -1,0 +1,192 @@
+"""`BaselineDetector`: what changed since the clear-corridor reference, matched left to right.
+
+The simple detector of the surveillance cycle (the dense-stereo one comes later). Per cycle:
+
+1. changed regions of each current frame against its calibration reference frame
+   (`vision.change.changed_regions`, with the registration rotation of that camera);
+2. for each left region, largest first: its top point, then well-textured corners inside it
+   (Shi-Tomasi, the upper part of the region first, since the top is what is measured);
+3. each point is matched into the right image along its epipolar curve within the corridor's
+   depth range (`vision.epipolar.match_along_epipolar`, drift-corrected cameras), and the match
+   is kept only if it lands inside a (dilated) changed region of the right image: a change seen
+   by one camera only, or a match on static background, is not an object.
+
+A region with no reliable match yields nothing: no guesses. Candidates carry the right point,
+so the cycle triangulates them directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from towerwatch.monitoring.detector import Candidate, DetectionInput
+from towerwatch.vision.change import ChangedRegion, ChangeParams, changed_regions
+from towerwatch.vision.epipolar import MatchParams, match_along_epipolar
+
+logger = logging.getLogger(__name__)
+
+_CORNER_PAD_PX = 4  # context around a region's box for the corner measure
+
+
+@dataclass(frozen=True)
+class BaselineParams:
+    """Tuning of `BaselineDetector`."""
+
+    max_regions: int = 8  # left regions examined per cycle, largest first
+    points_per_region: int = 5  # the top point plus up to this many minus one corners
+    upper_fraction: float = 0.5  # corners in this upper fraction of a region's box come first
+    corner_quality: float = 0.05  # cv2.goodFeaturesToTrack qualityLevel
+    corner_distance_px: int = 10  # between chosen corners
+    depth_margin: float = 1.25  # search depths (near / margin, far * margin) of the corridor
+    min_depth_m: float = 1.0  # never search closer than this
+    right_dilate_px: int = 15  # a match must land within this (px) of a right changed region
+    change: ChangeParams = field(default_factory=ChangeParams)
+    match: MatchParams = field(default_factory=MatchParams)
+
+    def __post_init__(self) -> None:
+        if self.max_regions < 1 or self.points_per_region < 1:
+            raise ValueError("max_regions and points_per_region must be >= 1")
+        if not 0.0 < self.upper_fraction <= 1.0:
+            raise ValueError(f"upper_fraction must be in (0, 1], got {self.upper_fraction}")
+        if self.depth_margin < 1.0 or self.min_depth_m <= 0 or self.right_dilate_px < 0:
+            raise ValueError("depth_margin must be >= 1, min_depth_m > 0, right_dilate_px >= 0")
+
+
+def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 1:
+        return np.ascontiguousarray(image[..., 0])
+    return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+
+
+def _near_change(changed: NDArray[np.uint8], uv: tuple[float, float], radius_px: int) -> bool:
+    """Whether a changed pixel lies within radius_px (a square) of pixel uv."""
+    h, w = changed.shape
+    u, v = round(uv[0]), round(uv[1])
+    u0, v0 = max(u - radius_px, 0), max(v - radius_px, 0)
+    u1, v1 = min(u + radius_px + 1, w), min(v + radius_px + 1, h)
+    return u0 < u1 and v0 < v1 and bool(changed[v0:v1, u0:u1].any())
+
+
+class BaselineDetector:
+    """Changed regions in both images, matched along epipolar curves; see the module doc."""
+
+    name = "baseline"
+
+    def __init__(self, params: BaselineParams | None = None) -> None:
+        self.params = params if params is not None else BaselineParams()
+
+    def depth_range_m(self, inp: DetectionInput) -> tuple[float, float]:
+        """The depths (m, left camera z) searched: the corridor widened by depth_margin."""
+        p = self.params
+        near = max(p.min_depth_m, inp.corridor_near_m / p.depth_margin)
+        far = max(near * 1.01, inp.corridor_far_m * p.depth_margin)
+        return near, far
+
+    def _regions(self, inp: DetectionInput, side: str) -> list[ChangedRegion]:
+        if side not in inp.references or side not in inp.R_delta:
+            raise ValueError(f"view {inp.view}: no {side} reference frame or R_delta to compare")
+        ref = inp.references[side]
+        current = inp.pair.left.image if side == "left" else inp.pair.right.image
+        return changed_regions(
+            ref.image, current, ref.camera.K, inp.R_delta[side], ref.mask, self.params.change
+        )
+
+    def _points(self, gray: NDArray[np.uint8], region: ChangedRegion) -> list[tuple[float, float]]:
+        """The region's top point, then its corners, the upper part of its box first."""
+        p = self.params
+        points = [region.top_uv]
+        if p.points_per_region == 1:
+            return points
+        # on the region's box only: the corner measure over the whole frame costs 30 ms
+        h, w = gray.shape
+        u0, v0, u1, v1 = region.bbox_px
+        cu0, cv0 = max(u0 - _CORNER_PAD_PX, 0), max(v0 - _CORNER_PAD_PX, 0)
+        cu1, cv1 = min(u1 + _CORNER_PAD_PX, w), min(v1 + _CORNER_PAD_PX, h)
+        found = cv2.goodFeaturesToTrack(
+            np.ascontiguousarray(gray[cv0:cv1, cu0:cu1]),
+            maxCorners=4 * p.points_per_region,
+            qualityLevel=p.corner_quality,
+            minDistance=p.corner_distance_px,
+            mask=np.ascontiguousarray(region.mask[cv0:cv1, cu0:cu1]),
+            blockSize=5,
+        )
+        if found is None:
+            return points
+        corners = found.reshape(-1, 2).astype(np.float64) + np.array([cu0, cv0], dtype=np.float64)
+        split = v0 + p.upper_fraction * (v1 - v0)
+        upper = corners[:, 1] <= split
+        # upper part first, each part by how textured it is (goodFeaturesToTrack's order)
+        ordered = np.vstack([corners[upper], corners[~upper]])
+        top = np.array(region.top_uv)
+        for uv in ordered:
+            if len(points) >= p.points_per_region:
+                break
+            if float(np.hypot(*(uv - top))) < p.corner_distance_px:
+                continue
+            points.append((float(uv[0]), float(uv[1])))
+        return points
+
+    def detect(self, inp: DetectionInput) -> list[Candidate]:
+        """Candidates (left pixels, with their right match) of objects new since the reference."""
+        t0 = time.perf_counter()
+        p = self.params
+        left_regions = self._regions(inp, "left")
+        if not left_regions:
+            logger.info("view %s: baseline found no change", inp.view)
+            return []
+        right_regions = self._regions(inp, "right")
+        if not right_regions:
+            logger.info(
+                "view %s: baseline: %d changed regions left, none right",
+                inp.view,
+                len(left_regions),
+            )
+            return []
+        right_changed = np.zeros_like(right_regions[0].mask)
+        for region in right_regions:
+            right_changed = np.asarray(cv2.max(right_changed, region.mask), dtype=np.uint8)
+        left_gray, right_gray = _gray(inp.pair.left.image), _gray(inp.pair.right.image)
+        depths = self.depth_range_m(inp)
+        cal = inp.calibration
+        out: list[Candidate] = []
+        refused: dict[str, int] = {}
+        for region in left_regions[: p.max_regions]:
+            for uv in self._points(left_gray, region):
+                m = match_along_epipolar(
+                    left_gray, right_gray, uv, cal.left, cal.right, depths, p.match
+                )
+                if m.uv_right is None:
+                    key = m.reason.split(":")[0]
+                    refused[key] = refused.get(key, 0) + 1
+                    continue
+                if not _near_change(right_changed, m.uv_right, p.right_dilate_px):
+                    refused["outside right change"] = refused.get("outside right change", 0) + 1
+                    continue
+                out.append(
+                    Candidate(
+                        uv_left=uv,
+                        uv_right=m.uv_right,
+                        object_class="other",
+                        source="baseline",
+                        score=m.score,
+                        sigma_px=m.sigma_px,
+                    )
+                )
+        logger.info(
+            "view %s: baseline: %d regions left, %d right, %d candidates in %.2f s; refused %s",
+            inp.view,
+            len(left_regions),
+            len(right_regions),
+            len(out),
+            time.perf_counter() - t0,
+            refused or "none",
+        )
+        return out

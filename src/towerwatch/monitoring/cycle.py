@@ -1,0 +1,666 @@
+"""One surveillance cycle of one view: presets, pair, registration, detection, rules, storage.
+
+`run_cycle` goes through the stages of DESIGN.md and times each (`stage_timings_s`: "ptz",
+"capture", "registration", "detection", "measurement", "rules", "snapshot", "storage"; a
+stage that did not run is absent). The cycle row is committed first ("running"), so a crash
+leaves a row the daemon marks interrupted at restart; everything the cycle found is written
+at the end in one transaction, so a cycle is never half-written.
+
+Fault mapping (`rules.DeviceFault`; the cycle then measures nothing, counts no clear cycle):
+- no active calibration -> "no_active_calibration" (the cameras are not moved);
+- a device error on goto or while polling the pose (unreachable, timeout, auth, refused ...)
+  or a preset id the adapter refuses -> "camera_offline";
+- the dome settled away from the calibration's recorded pose (`PresetNotReached`, settled) ->
+  "camera_moved"; still moving when the move timeout ends -> "camera_offline": the camera
+  answers but does not carry out the command (PTZ not under our control, e.g. manual
+  operation or a mechanical fault), and the view stays blind until someone looks;
+- no pair (stream down, stalled, frozen, skew too large) -> "camera_offline" of that camera;
+- registration refused (`CameraMoved`) -> "camera_moved".
+A detector raising an expected error is logged and recorded and the others still run; the
+cycle is then "not_measured" (unless it alarms) and counts as clear for no open alarm.
+
+Clear cycles: a fault-free cycle counts as clear for an open clearance alarm only when nothing
+it saw may be that alarm's object: alarming and refused measurements hold their fingerprints
+(rules), a candidate that could not be measured within `CycleParams.hold_radius_px` of the
+alarm's vertical in the left image holds it, and a failed detector holds them all.
+
+Shutdown: the event is checked between stages (and while waiting for a preset); set before
+the final transaction, the cycle is finished "interrupted" with no alarm written.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
+
+from towerwatch.capture.errors import CaptureError
+from towerwatch.capture.pair import FramePair, PairGrabber
+from towerwatch.capture.registration import CameraMoved, ReferenceFrame, reregister
+from towerwatch.config.models import ThresholdsConfig, ViewConfig
+from towerwatch.devices.base import PTZCamera, PTZPosition, PTZStatus
+from towerwatch.devices.errors import DeviceError
+from towerwatch.devices.verify import PresetNotReached, wait_for_preset
+from towerwatch.formats.calibration_file import calibration_from_dict
+from towerwatch.geometry.calibration import StereoCalibration
+from towerwatch.geometry.camera import Camera
+from towerwatch.geometry.conductor import Catenary
+from towerwatch.geometry.errors import InputError
+from towerwatch.geometry.survey import SIDES, Side
+from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
+from towerwatch.monitoring.measure import (
+    Measured,
+    NotMeasured,
+    depth_range_m,
+    held_by_unmeasured,
+    measure_candidates,
+    measurement_record,
+    run_detectors,
+    unmeasured_notes,
+)
+from towerwatch.monitoring.rules import (
+    CycleResult,
+    DeviceCode,
+    DeviceFault,
+    Refusal,
+    RuleParams,
+    evaluate_cycle,
+    resolved_device_codes,
+)
+from towerwatch.monitoring.snapshot import SnapshotError, annotate_fig17, write_snapshot
+from towerwatch.storage import alarms as alarm_store
+from towerwatch.storage import calibrations as calibration_store
+from towerwatch.storage import cycles as cycle_store
+from towerwatch.vision.epipolar import MatchParams
+from towerwatch.vision.registration import RegistrationParams
+
+logger = logging.getLogger(__name__)
+
+# The keys of stage_timings_s, in order (a stage that did not run is absent).
+STAGES: tuple[str, ...] = (
+    *("ptz", "capture", "registration", "detection"),
+    *("measurement", "rules", "snapshot", "storage"),
+)
+_MAX_FAULT_TEXT = 2000
+
+
+@dataclass(frozen=True)
+class CycleParams:
+    """Tunables of one cycle; the defaults suit the DS-2DE4220IW-D pair at zoom 3."""
+
+    preset_tolerance_deg: float = 0.5  # = RegistrationParams.max_angle_deg: beyond, it moved
+    zoom_tolerance: float = 0.15  # zoom factor
+    # The pose must be still this long before frames count; keep it above the stream's
+    # latency, so a frame arriving after verification was captured while still.
+    settle_s: float = 0.5
+    move_timeout_s: float = 30.0  # longest wait for a preset to settle
+    poll_s: float = 0.2  # status polling period while waiting (ISAPI answers in ~50 ms)
+    max_skew_s: float | None = None  # None: the grabber's own limit
+    grab_timeout_s: float | None = None  # None: the grabber's own timeout
+    sigma_px: float = 0.5  # 1-sigma pixel noise of candidates whose source gave uv_right
+    min_sigma_px: float = 0.3  # floor under a match's own sigma (sub-pixel is optimistic)
+    resolve_after_n: int = 3  # consecutive clear cycles before a clearance alarm resolves
+    hold_radius_px: float = 100.0  # an unmeasured candidate this near an open alarm holds it
+    rules: RuleParams = RuleParams()
+    registration: RegistrationParams | None = None  # None: vision.registration defaults
+    match: MatchParams | None = None  # None: vision.epipolar defaults
+
+    def __post_init__(self) -> None:
+        positive = {
+            "preset_tolerance_deg": self.preset_tolerance_deg,
+            "zoom_tolerance": self.zoom_tolerance,
+            "move_timeout_s": self.move_timeout_s,
+            "poll_s": self.poll_s,
+            "sigma_px": self.sigma_px,
+            "min_sigma_px": self.min_sigma_px,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"CycleParams.{name} must be positive, got {value!r}")
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0):
+            raise ValueError(f"CycleParams.settle_s must be >= 0, got {self.settle_s!r}")
+        if self.hold_radius_px < 0:
+            raise ValueError(f"CycleParams.hold_radius_px must be >= 0: {self.hold_radius_px}")
+        if self.resolve_after_n < 1:
+            raise ValueError(f"CycleParams.resolve_after_n must be >= 1: {self.resolve_after_n}")
+
+
+# ---------------------------------------------------------------- the active calibration
+
+
+class CalibrationUnusable(InputError):
+    """The view's active calibration cannot be used (document, poses or reference frames)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ActiveCalibration:
+    """A view's active calibration with its reference frames and recorded PTZ poses."""
+
+    id: int
+    view: str
+    calibration: StereoCalibration
+    references: dict[str, ReferenceFrame]
+    ptz_poses: dict[str, PTZPosition]
+
+
+def _pose(d: Any, what: str) -> PTZPosition:
+    try:
+        pose = PTZPosition(float(d["pan_deg"]), float(d["tilt_deg"]), float(d["zoom"]))
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationUnusable(f"{what}: expected pan_deg, tilt_deg and zoom") from None
+    if not all(math.isfinite(v) for v in (pose.pan_deg, pose.tilt_deg, pose.zoom)):
+        raise CalibrationUnusable(f"{what}: not finite")
+    return pose
+
+
+def _reference(
+    data_dir: Path, rel: str | None, side: Side, cal: StereoCalibration, what: str
+) -> ReferenceFrame:
+    if not rel:
+        raise CalibrationUnusable(f"{what}: no {side} reference frame recorded")
+    path = Path(data_dir) / rel
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise CalibrationUnusable(f"{what}: {side} reference frame {rel} is missing or unreadable")
+    w, h = cal.image_size
+    if image.shape[:2] != (h, w):
+        raise CalibrationUnusable(
+            f"{what}: {side} reference frame {rel} is {image.shape[1]}x{image.shape[0]}, "
+            f"the calibration is for {w}x{h}"
+        )
+    return ReferenceFrame(side, cal.camera(side), np.asarray(image, dtype=np.uint8))
+
+
+def load_active_calibration(
+    session_factory: sessionmaker[Session], view: str, data_dir: Path
+) -> ActiveCalibration | None:
+    """The view's active calibration, ready for cycles; None if none; CalibrationUnusable."""
+    with session_factory() as session:
+        row = calibration_store.get_active_calibration(session, view)
+        if row is None:
+            return None
+        cal_id, document, poses = row.id, row.document, row.ptz_poses
+        paths = {"left": row.reference_left_path, "right": row.reference_right_path}
+    what = f"view {view}: active calibration {cal_id}"
+    try:
+        cal = calibration_from_dict(document)
+    except InputError as exc:
+        raise CalibrationUnusable(f"{what}: {exc}") from None
+    if not isinstance(poses, dict):
+        raise CalibrationUnusable(f"{what}: no PTZ poses recorded")
+    ptz: dict[str, PTZPosition] = {
+        side: _pose(poses.get(side), f"{what}: {side} PTZ pose") for side in SIDES
+    }
+    refs: dict[str, ReferenceFrame] = {
+        side: _reference(data_dir, paths[side], side, cal, what) for side in SIDES
+    }
+    return ActiveCalibration(cal_id, view, cal, refs, ptz)
+
+
+# ---------------------------------------------------------------- the cycle
+
+
+@dataclass
+class ViewContext:
+    """What a view's cycles need, built once per view by the runtime."""
+
+    view: ViewConfig
+    cameras: dict[str, PTZCamera]  # "left", "right"
+    grabber: PairGrabber
+    conductors: tuple[Catenary, ...]
+    thresholds: ThresholdsConfig
+    detectors: Sequence[Detector]
+    session_factory: sessionmaker[Session]
+    data_dir: Path
+    params: CycleParams = field(default_factory=CycleParams)
+
+
+@dataclass(frozen=True)
+class CycleOutcome:
+    """What one cycle did; `alarms_raised` are the alarms (clearance and device) it
+    opened or refreshed."""
+
+    cycle_id: int
+    view: str
+    outcome: str  # storage.cycles.CYCLE_OUTCOMES
+    fault: str | None
+    alarms_raised: tuple[int, ...]
+    stage_timings_s: dict[str, float]
+    faults: tuple[DeviceFault, ...] = ()
+    measured: tuple[Measured, ...] = ()
+    not_measured: tuple[NotMeasured, ...] = ()
+    refusals: tuple[Refusal, ...] = ()
+    detector_errors: dict[str, str] = field(default_factory=dict)
+    snapshot_path: str | None = None
+    resolved_alarms: tuple[int, ...] = ()
+
+
+class _Interrupted(Exception):
+    """Shutdown was requested; unwinds the stages."""
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+def _pose_dict(p: PTZPosition) -> dict[str, float]:
+    return {"pan_deg": p.pan_deg, "tilt_deg": p.tilt_deg, "zoom": p.zoom}
+
+
+class _Run:
+    """The state of one running cycle; one method per stage."""
+
+    def __init__(
+        self,
+        ctx: ViewContext,
+        active: ActiveCalibration | None,
+        shutdown: threading.Event | None,
+    ) -> None:
+        self.ctx, self.active, self.params = ctx, active, ctx.params
+        self.name = ctx.view.name
+        self.shutdown = shutdown or threading.Event()
+        self.timings: dict[str, float] = {}
+        self.faults: list[DeviceFault] = []
+        self.poses: dict[str, dict[str, float]] = {}
+        self.pair: FramePair | None = None
+        self.calibration: StereoCalibration | None = None  # drift-corrected
+        self.residual_px: float | None = None
+        self.R_delta: dict[str, NDArray[np.float64]] = {}
+        self.candidates: list[Candidate] = []
+        self.detector_errors: dict[str, str] = {}
+        self.measured: list[Measured] = []
+        self.not_measured: list[NotMeasured] = []
+        self.known: dict[str, tuple[float, float]] = {}
+        self.result: CycleResult | None = None
+        self.snapshot_path: str | None = None
+        self.stage_now = "start"
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Time a stage; check for shutdown before it starts."""
+        if self.shutdown.is_set():
+            raise _Interrupted(name)
+        self.stage_now = name
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] = time.perf_counter() - t0
+
+    def fault(self, code: DeviceCode, detail: str, camera: str | None = None) -> None:
+        """Record a device fault (logged once here)."""
+        logger.warning("view %s: %s (%s): %s", self.name, code, camera or "view", detail)
+        self.faults.append(DeviceFault(code, detail, camera))
+
+    # --- stages 3-5: presets, pair, registration ---------------------------------------
+
+    def _sleep(self, seconds: float) -> None:
+        if self.shutdown.wait(seconds):
+            raise _Interrupted("ptz")
+
+    def _goto_and_wait(self, side: str, preset_id: str, expected: PTZPosition) -> PTZStatus:
+        cam = self.ctx.cameras[side]
+        cam.goto_preset(preset_id)
+        p = self.params
+        return wait_for_preset(
+            cam,
+            expected,
+            tolerance_deg=p.preset_tolerance_deg,
+            settle_s=p.settle_s,
+            timeout_s=p.move_timeout_s,
+            poll_s=p.poll_s,
+            zoom_tolerance=p.zoom_tolerance,
+            sleep=self._sleep,
+        )
+
+    def ptz(self, active: ActiveCalibration) -> float:
+        """Both cameras to their presets at once; the monotonic time both were verified."""
+        presets = {"left": self.ctx.view.left_preset_id, "right": self.ctx.view.right_preset_id}
+        interrupted = False
+        with ThreadPoolExecutor(2, thread_name_prefix=f"ptz-{self.name}") as pool:
+            futures = {
+                side: pool.submit(self._goto_and_wait, side, presets[side], active.ptz_poses[side])
+                for side in SIDES
+            }
+            for side, fut in futures.items():
+                try:
+                    self.poses[side] = _pose_dict(fut.result().position)
+                except _Interrupted:
+                    interrupted = True
+                except PresetNotReached as exc:
+                    self.poses[side] = _pose_dict(exc.last_position)
+                    self.fault("camera_moved" if exc.settled else "camera_offline", str(exc), side)
+                except DeviceError as exc:
+                    self.fault("camera_offline", str(exc), side)
+                except ValueError as exc:  # a preset id the adapter refuses (ISAPI 1..300)
+                    self.fault("camera_offline", f"cannot go to preset: {exc}", side)
+        if interrupted:
+            raise _Interrupted("ptz")
+        return time.monotonic()
+
+    def _side_of(self, reader_name: str) -> str | None:
+        if reader_name == self.ctx.grabber.left.name:
+            return "left"
+        if reader_name == self.ctx.grabber.right.name:
+            return "right"
+        return None
+
+    def capture(self, after_mono: float) -> None:
+        """A synchronized pair captured after both presets settled."""
+        p = self.params
+        try:
+            self.pair = self.ctx.grabber.grab_pair(
+                after_mono, max_skew_s=p.max_skew_s, timeout_s=p.grab_timeout_s
+            )
+        except CaptureError as exc:
+            self.fault("camera_offline", str(exc), self._side_of(exc.camera))
+
+    def register(self, active: ActiveCalibration, pair: FramePair) -> None:
+        """Drift-correct both cameras against the references; CameraMoved -> camera_moved."""
+        fixed: dict[str, Camera] = {}
+        R_delta: dict[str, NDArray[np.float64]] = {}
+        residuals: list[float] = []
+        images = {"left": pair.left.image, "right": pair.right.image}
+        with ThreadPoolExecutor(2, thread_name_prefix=f"reg-{self.name}") as pool:
+            # OpenCV releases the GIL: the two registrations run side by side.
+            futures = {
+                side: pool.submit(
+                    reregister, active.references[side], images[side], self.params.registration
+                )
+                for side in SIDES
+            }
+        for side, fut in futures.items():
+            try:
+                reg = fut.result()
+            except CameraMoved as exc:
+                self.fault("camera_moved", str(exc), side)
+                continue
+            fixed[side], R_delta[side] = reg.camera, reg.registration.R_delta
+            residuals.append(reg.registration.residual_px)
+        if residuals:
+            self.residual_px = float(np.mean(residuals))
+        if len(fixed) == 2:
+            self.calibration = replace(active.calibration, left=fixed["left"], right=fixed["right"])
+            self.R_delta = R_delta
+
+    # --- stages 6-9 ----------------------------------------------------------------------
+
+    def detect(self, active: ActiveCalibration, pair: FramePair, cal: StereoCalibration) -> None:
+        """Every detector's candidates; an expected detector error is recorded, not fatal."""
+        view = self.ctx.view
+        inp = DetectionInput(
+            self.name,
+            pair,
+            cal,
+            active.references,
+            self.R_delta,
+            view.corridor_near_m,
+            view.corridor_far_m,
+        )
+        self.candidates, self.detector_errors = run_detectors(self.ctx.detectors, inp)
+
+    def measure(self, pair: FramePair, cal: StereoCalibration) -> None:
+        """Match, triangulate and measure the candidates."""
+        view, p = self.ctx.view, self.params
+        self.measured, self.not_measured = measure_candidates(
+            self.candidates,
+            pair.left.image,
+            pair.right.image,
+            cal,
+            self.ctx.conductors,
+            depth_range_m(view.corridor_near_m, view.corridor_far_m),
+            sigma_px=p.sigma_px,
+            min_sigma_px=p.min_sigma_px,
+            match_params=p.match,
+            view=self.name,
+        )
+
+    def rules(self) -> None:
+        """The alarm decisions (device decisions only when faulted)."""
+        if not self.faults:
+            with self.ctx.session_factory() as session:
+                self.known = alarm_store.open_clearance_positions(session, self.name)
+        self.result = evaluate_cycle(
+            self.name,
+            [m.obj for m in self.measured],
+            self.ctx.thresholds,
+            faults=self.faults,
+            known=self.known,
+            params=self.params.rules,
+        )
+
+    def snapshot(self, result: CycleResult, cycle_id: int) -> None:
+        """The Fig. 17 snapshot of the alarming decisions; a write failure is only logged."""
+        if self.pair is None or self.calibration is None:
+            return
+        at = self.pair.left.t_utc
+        try:
+            image = annotate_fig17(
+                self.pair.left.image,
+                self.calibration.left,
+                result.alarming,
+                self.ctx.conductors,
+                view=self.name,
+                at=at,
+            )
+            self.snapshot_path = write_snapshot(
+                self.ctx.data_dir, self.name, cycle_id, image, at=at
+            )
+        except (OSError, SnapshotError) as exc:
+            logger.error(
+                "view %s: snapshot of cycle %d not written, alarm kept without it: %s",
+                self.name,
+                cycle_id,
+                exc,
+            )
+
+    def acquire(self, active: ActiveCalibration) -> None:
+        """Stages 3-7: presets, pair, registration, detection, measurement; a fault ends them."""
+        with self.stage("ptz"):
+            settled_mono = self.ptz(active)
+        if self.faults:
+            return
+        with self.stage("capture"):
+            self.capture(settled_mono)
+        if self.faults or self.pair is None:
+            return
+        with self.stage("registration"):
+            self.register(active, self.pair)
+        if self.faults or self.calibration is None:
+            return
+        with self.stage("detection"):
+            self.detect(active, self.pair, self.calibration)
+        with self.stage("measurement"):
+            self.measure(self.pair, self.calibration)
+
+    def execute(self, cycle_id: int) -> CycleResult:
+        """Stages 2-9; the rules' result (device decisions only when faulted)."""
+        if self.active is not None:
+            self.acquire(self.active)
+        with self.stage("rules"):
+            self.rules()
+        assert self.result is not None
+        if self.result.alarming:
+            with self.stage("snapshot"):
+                self.snapshot(self.result, cycle_id)
+        if self.shutdown.is_set():
+            raise _Interrupted("storage")
+        return self.result
+
+    # --- stage 10 ------------------------------------------------------------------------
+
+    def outcome(self, result: CycleResult) -> tuple[str, str | None]:
+        """(outcome, fault text) of a completed cycle."""
+        if self.faults:
+            return "device_fault", "; ".join(d.message for d in result.device)
+        notes = unmeasured_notes(self.detector_errors, self.not_measured, result.refusals)
+        text = notes[:_MAX_FAULT_TEXT] or None
+        if result.alarming:
+            return "alarm", text
+        if self.not_measured or result.refusals or self.detector_errors:
+            return "not_measured", text
+        return "clear", text
+
+    def held(self) -> frozenset[str]:
+        """Open alarms this cycle cannot show are gone: all of them when a detector failed
+        (it did not look), else those an unmeasured candidate may be looking at."""
+        if self.detector_errors:
+            return frozenset(self.known)
+        if self.calibration is None:
+            return frozenset()
+        return held_by_unmeasured(
+            self.not_measured,
+            self.known,
+            self.calibration.left,
+            self.params.hold_radius_px,
+            self.ctx.conductors,
+        )
+
+    def persist(self, cycle_id: int, result: CycleResult) -> CycleOutcome:
+        """Measurements, alarms, clear-cycle counts and the cycle row in one transaction."""
+        self.stage_now = "storage"
+        t0 = time.perf_counter()
+        now = _now()
+        seen_at = self.pair.left.t_utc if self.pair is not None else now
+        outcome, fault_text = self.outcome(result)
+        raised: list[int] = []
+        resolved: list[int] = []
+        with self.ctx.session_factory() as session:
+            ids: dict[tuple[float, float, float], int] = {}
+            for m in self.measured:
+                row = cycle_store.add_measurement(session, cycle_id, measurement_record(m, seen_at))
+                ids.setdefault(m.obj.X_gcs, row.id)
+            for d in result.alarming:
+                obs = d.to_observation(seen_at, self.snapshot_path, ids.get(d.position_gcs))
+                raised.append(alarm_store.upsert_clearance_alarm(session, obs).id)
+            if result.clearance_evaluated:
+                seen = result.fingerprints_seen | self.held()
+                back = alarm_store.record_clear_cycle(
+                    session, self.name, seen, self.params.resolve_after_n, at=now
+                )
+                resolved += [a.id for a in back]
+            for dd in result.device:
+                alarm = alarm_store.upsert_device_alarm(
+                    session, self.name, dd.code, dd.severity, dd.message, now
+                )
+                raised.append(alarm.id)
+            for code in sorted(resolved_device_codes(self.faults)):
+                back_dev = alarm_store.resolve_device_alarm(session, self.name, code, now)
+                if back_dev is not None:
+                    resolved.append(back_dev.id)
+            self.timings["storage"] = time.perf_counter() - t0
+            cycle_store.finish_cycle(session, cycle_id, self.record(outcome, fault_text, now))
+            session.commit()
+        self.timings["storage"] = time.perf_counter() - t0
+        return self.to_outcome(cycle_id, outcome, fault_text, raised, resolved)
+
+    def record(self, outcome: str, fault: str | None, now: datetime) -> cycle_store.CycleRecord:
+        """The cycle row's final values."""
+        pair = self.pair
+        return cycle_store.CycleRecord(
+            finished=now,
+            outcome=outcome,
+            fault=fault,
+            capture_left_at=pair.left.t_utc if pair is not None else None,
+            capture_right_at=pair.right.t_utc if pair is not None else None,
+            skew_s=pair.skew_s if pair is not None else None,
+            ptz_poses=dict(self.poses) or None,
+            registration_residual_px=self.residual_px,
+            stage_timings_s=dict(self.timings),
+            snapshot_path=self.snapshot_path,
+            detections=len(self.candidates),
+        )
+
+    def to_outcome(
+        self,
+        cycle_id: int,
+        outcome: str,
+        fault: str | None,
+        raised: Sequence[int] = (),
+        resolved: Sequence[int] = (),
+    ) -> CycleOutcome:
+        """The caller's summary."""
+        return CycleOutcome(
+            cycle_id,
+            self.name,
+            outcome,
+            fault,
+            tuple(raised),
+            dict(self.timings),
+            faults=tuple(self.faults),
+            measured=tuple(self.measured),
+            not_measured=tuple(self.not_measured),
+            refusals=self.result.refusals if self.result is not None else (),
+            detector_errors=dict(self.detector_errors),
+            snapshot_path=self.snapshot_path,
+            resolved_alarms=tuple(resolved),
+        )
+
+    def finish_interrupted(self, cycle_id: int, why: str) -> CycleOutcome:
+        """Finish the row as interrupted, writing no alarm."""
+        now = _now()
+        with self.ctx.session_factory() as session:
+            cycle_store.finish_cycle(session, cycle_id, self.record("interrupted", why, now))
+            session.commit()
+        return self.to_outcome(cycle_id, "interrupted", why)
+
+
+def run_cycle(
+    ctx: ViewContext,
+    active: ActiveCalibration | None,
+    *,
+    trigger: str = "schedule",
+    shutdown: threading.Event | None = None,
+    calibration_problem: str | None = None,
+) -> CycleOutcome:
+    """Run one surveillance cycle of ctx's view against `active` (None: device fault).
+
+    `calibration_problem` (e.g. a CalibrationUnusable message) is the detail of the
+    no_active_calibration fault when `active` is None.
+    """
+    run = _Run(ctx, active, shutdown)
+    with ctx.session_factory() as session:
+        row = cycle_store.start_cycle(
+            session, run.name, active.id if active else None, _now(), trigger
+        )
+        session.commit()
+        cycle_id = row.id
+    if active is None:
+        detail = calibration_problem or "no active calibration: calibrate the view"
+        run.fault("no_active_calibration", detail)
+    try:
+        try:
+            result = run.execute(cycle_id)
+        except _Interrupted as stop:
+            logger.info("view %s: cycle %d interrupted before %s", run.name, cycle_id, stop)
+            return run.finish_interrupted(cycle_id, f"shutdown requested (before {stop})")
+        return run.persist(cycle_id, result)
+    except BaseException as exc:
+        _finish_after_error(run, cycle_id, exc)
+        raise
+
+
+def _finish_after_error(run: _Run, cycle_id: int, exc: BaseException) -> None:
+    """Best effort: a cycle that failed is finished "interrupted" with the reason."""
+    why = f"cycle failed during {run.stage_now}: {type(exc).__name__}: {exc}"[:_MAX_FAULT_TEXT]
+    logger.error("view %s: cycle %d %s", run.name, cycle_id, why)
+    try:
+        run.finish_interrupted(cycle_id, why)
+    except (SQLAlchemyError, ValueError) as db_exc:  # database down, or row already finished
+        logger.error(
+            "view %s: cycle %d not finished as interrupted: %s", run.name, cycle_id, db_exc
+        )

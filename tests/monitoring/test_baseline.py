@@ -1,0 +1,225 @@
+"""BaselineDetector end to end on rendered demo frames: the crane drives in and is measured."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from datetime import UTC, datetime
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from towerwatch.capture.pair import FramePair
+from towerwatch.capture.registration import ReferenceFrame
+from towerwatch.capture.rtsp_reader import Frame
+from towerwatch.devices.base import PTZPosition
+from towerwatch.geometry.calibration import StereoCalibration
+from towerwatch.geometry.camera import Camera
+from towerwatch.geometry.triangulation import triangulate
+from towerwatch.monitoring.baseline import BaselineDetector, BaselineParams
+from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
+from towerwatch.sim.optics import camera_at, preset_position
+from towerwatch.sim.render import Renderer
+from towerwatch.sim.scene import CameraSpec, Obstacle, Scene, load_scene
+
+Array = NDArray[np.float64]
+Image = NDArray[np.uint8]
+CRANE_FOOT = (-24.0, 250.0, 0.0)  # where the demo drives the crane
+DRIFT_DEG = {"left": (0.05, -0.03), "right": (-0.04, 0.02)}  # pan, tilt since the reference
+SIDES = ("left", "right")
+TOP_TOLERANCE_M = 0.5
+ON_CRANE_TOLERANCE_M = 3.0
+
+
+def _with_crane(scene: Scene) -> Scene:
+    obstacles = tuple(
+        dataclasses.replace(o, foot_gcs=CRANE_FOOT) if o.name == "crane" else o
+        for o in scene.obstacles
+    )
+    return dataclasses.replace(scene, obstacles=obstacles)
+
+
+def _crane(scene: Scene) -> Obstacle:
+    return next(o for o in _with_crane(scene).obstacles if o.name == "crane")
+
+
+def _crane_segments(ob: Obstacle) -> list[tuple[Array, Array]]:
+    """Axis segments (GCS) of the crane as sim/render_objects.py draws it."""
+    foot = np.asarray(ob.foot_gcs, dtype=np.float64)
+    w = max(ob.width_m, 0.3)
+    top = ob.height_m - w
+    jib = ob.jib_m if ob.jib_m > 0 else 0.9 * ob.height_m
+    az = math.radians(ob.azimuth_deg)
+    fwd = np.array([math.sin(az), math.cos(az), 0.0])
+    side = np.array([math.cos(az), -math.sin(az), 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    head, apex = foot + top * z, foot + ob.height_m * z
+    chord = head + 0.8 * w * z
+    trolley = head + 0.6 * jib * fwd
+    ballast = head - 0.3 * jib * 0.85 * fwd - 0.8 * z  # centres of the two cuboids
+    cab = head + (w / 2 + 0.6) * side - z
+    return [
+        (foot, apex),  # mast
+        (head, head + jib * fwd),  # jib
+        (chord, chord + jib * fwd),
+        (head, head - 0.3 * jib * fwd),  # counter-jib
+        (apex, chord + 0.7 * jib * fwd),  # ties
+        (apex, chord - 0.3 * jib * fwd),
+        (ballast - w * side, ballast + w * side),
+        (cab - 0.8 * fwd, cab + 0.8 * fwd),
+        (trolley, trolley - (max(0.55 * top, 1.0) + 0.75) * z),  # hook line and block
+    ]
+
+
+def _distance_to_crane(X: Array, segments: list[tuple[Array, Array]]) -> float:
+    best = math.inf
+    for a, b in segments:
+        ab = b - a
+        s = float(np.clip((X - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(X - (a + s * ab))))
+    return best
+
+
+def _turned(spec: CameraSpec, side: str) -> Camera:
+    home = preset_position(spec)
+    dpan, dtilt = DRIFT_DEG[side]
+    return camera_at(spec, PTZPosition(home.pan_deg + dpan, home.tilt_deg + dtilt, home.zoom))
+
+
+@pytest.fixture(scope="module")
+def demo() -> Scene:
+    return load_scene("demo")
+
+
+@pytest.fixture(scope="module")
+def renderers(demo: Scene) -> tuple[Renderer, Renderer]:
+    """(clear corridor, crane driven in), sharing the painted ground."""
+    clear = Renderer(demo)
+    return clear, clear.with_scene(_with_crane(demo))
+
+
+@pytest.fixture(scope="module")
+def home_cams(demo: Scene) -> dict[str, Camera]:
+    return {s: camera_at(getattr(demo, s), preset_position(getattr(demo, s))) for s in SIDES}
+
+
+@pytest.fixture(scope="module")
+def references(
+    renderers: tuple[Renderer, Renderer], home_cams: dict[str, Camera]
+) -> dict[str, ReferenceFrame]:
+    return {
+        s: ReferenceFrame(
+            s, home_cams[s], renderers[0].render(home_cams[s], np.random.default_rng(k))
+        )
+        for k, s in enumerate(SIDES)
+    }
+
+
+def _input(
+    references: dict[str, ReferenceFrame],
+    images: dict[str, Image],
+    cams_now: dict[str, Camera],
+) -> DetectionInput:
+    now = datetime.now(UTC)
+    frames = {s: Frame(images[s], 1.0, now, 1, s) for s in SIDES}
+    pair = FramePair(frames["left"], frames["right"], 0.0)
+    cal = StereoCalibration((1920, 1080), cams_now["left"], cams_now["right"])
+    R_delta = {s: cams_now[s].R @ references[s].camera.R.T for s in SIDES}
+    return DetectionInput("span1", pair, cal, references, R_delta, 60.0, 400.0)
+
+
+def _render(renderer: Renderer, cams: dict[str, Camera], seed: int) -> dict[str, Image]:
+    return {
+        s: renderer.render(cams[s], np.random.default_rng([seed, k])) for k, s in enumerate(SIDES)
+    }
+
+
+def _reconstruct(inp: DetectionInput, cands: list[Candidate]) -> Array:
+    uv_l = np.array([c.uv_left for c in cands])
+    uv_r = np.array([c.uv_right for c in cands])
+    X: Array = triangulate(inp.calibration, uv_l, uv_r, 0.3).X
+    return X
+
+
+def test_is_a_detector() -> None:
+    det = BaselineDetector()
+    assert isinstance(det, Detector) and det.name == "baseline"
+    with pytest.raises(ValueError, match="upper_fraction"):
+        BaselineParams(upper_fraction=0.0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_unchanged_scene_gives_no_candidates(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+    seed: int,
+) -> None:
+    inp = _input(references, _render(renderers[0], home_cams, seed), home_cams)
+    assert BaselineDetector().detect(inp) == []
+
+
+@pytest.mark.parametrize("drifted", [False, True])
+def test_crane_is_found_and_its_top_measured(
+    demo: Scene,
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+    drifted: bool,
+) -> None:
+    cams_now = {s: _turned(getattr(demo, s), s) for s in SIDES} if drifted else home_cams
+    inp = _input(references, _render(renderers[1], cams_now, 7), cams_now)
+    cands = BaselineDetector().detect(inp)
+    assert cands, "the crane was not detected"
+    assert all(c.source == "baseline" and c.object_class == "other" for c in cands)
+    assert all(c.uv_right is not None and c.score is not None and c.score > 0.8 for c in cands)
+    X = _reconstruct(inp, cands)
+    crane = _crane(demo)
+    segments = _crane_segments(crane)
+    off_m = [_distance_to_crane(x, segments) for x in X]
+    top = X[int(np.argmax(X[:, 2]))]
+    print(
+        f"\n{len(cands)} candidates (drifted={drifted}); highest at z = {top[2]:.2f} m "
+        f"(crane top {crane.height_m} m); distance to the crane's members: max "
+        f"{max(off_m):.2f} m, median {np.median(off_m):.2f} m"
+    )
+    assert max(off_m) < ON_CRANE_TOLERANCE_M, X  # every candidate lies on the crane
+    assert abs(top[2] - crane.height_m) < TOP_TOLERANCE_M
+    assert np.hypot(top[0] - CRANE_FOOT[0], top[1] - CRANE_FOOT[1]) < ON_CRANE_TOLERANCE_M
+
+
+def test_change_seen_by_one_camera_only_gives_nothing(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    """The crane in the left frame only (the right one unchanged): no match, so no guess."""
+    crane_now = _render(renderers[1], home_cams, 8)
+    clear_now = _render(renderers[0], home_cams, 8)
+    inp = _input(references, {"left": crane_now["left"], "right": clear_now["right"]}, home_cams)
+    assert BaselineDetector().detect(inp) == []
+
+
+def test_missing_reference_is_named(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    inp = _input(references, _render(renderers[1], home_cams, 8), home_cams)
+    inp = dataclasses.replace(inp, references={"left": references["left"]})
+    with pytest.raises(ValueError, match="span1: no right reference"):
+        BaselineDetector().detect(inp)
+
+
+def test_one_point_per_region_gives_only_top_points(
+    demo: Scene,
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    inp = _input(references, _render(renderers[1], home_cams, 9), home_cams)
+    cands = BaselineDetector(BaselineParams(points_per_region=1)).detect(inp)
+    assert 1 <= len(cands) <= BaselineParams().max_regions
+    X = _reconstruct(inp, cands)
+    assert abs(float(X[:, 2].max()) - _crane(demo).height_m) < TOP_TOLERANCE_M
