@@ -16,7 +16,17 @@ from typing import Any
 
 from towerwatch.geometry.errors import InputError
 
-COMMANDS = ("calibrate", "locate", "checkerboard", "reproduce", "sim-cameras", "db", "apikey")
+COMMANDS = (
+    "calibrate",
+    "locate",
+    "checkerboard",
+    "reproduce",
+    "sim-cameras",
+    "db",
+    "apikey",
+    "run",
+    "demo",
+)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,0 +1,399 @@
+"""The daemon's Monitor on the simulated pair: real adapters and readers, a migrated SQLite DB.
+
+Faults are switched on in the simulator (auth refused, slow answers, a stopped camera) and
+the Monitor must report them as device alarms or clear errors, never crash, never leak the
+camera password.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from cycle_fixtures import READER_OPTIONS, free_base_port
+from sqlalchemy import select
+
+from towerwatch.app import build_camera
+from towerwatch.capture.rtsp_reader import RtspReader, StreamState
+from towerwatch.config.loader import config_from_dict
+from towerwatch.config.models import TowerConfig
+from towerwatch.devices.base import PTZCamera, PTZPosition
+from towerwatch.fileio import write_json_atomic
+from towerwatch.formats.calibration_file import calibration_to_dict
+from towerwatch.geometry.calibrate import calibrate_survey
+from towerwatch.geometry.errors import InputError
+from towerwatch.monitoring.cycle import CycleParams
+from towerwatch.monitoring.detector import Candidate
+from towerwatch.monitoring.runtime import Monitor
+from towerwatch.monitoring.service import CaptureFailed, CycleBusy, UnknownView
+from towerwatch.sim.cameras import SimulatedPair
+from towerwatch.sim.demo_site import demo_config, survey_where_heads_stand
+from towerwatch.sim.scene import load_scene
+from towerwatch.storage import calibrations as calibration_store
+from towerwatch.storage.engine import make_engine, make_session_factory
+from towerwatch.storage.migrate import upgrade
+from towerwatch.storage.models import Alarm, Cycle
+
+PASSWORD = "Runtime-S3cret-pw"
+VIEWS = ("span-a", "span-b")
+SIDES = ("left", "right")
+FAST = CycleParams(settle_s=0.3, poll_s=0.1, move_timeout_s=15.0, grab_timeout_s=20.0)
+WAIT_S = 60.0
+
+
+@dataclasses.dataclass
+class Site:
+    """A simulated pair with the daemon's adapters and readers on it."""
+
+    pair: SimulatedPair
+    cameras: dict[str, PTZCamera]
+    readers: dict[str, RtspReader]
+
+    def wait_streaming(self) -> None:
+        for reader in self.readers.values():
+            assert reader.wait_state({StreamState.STREAMING}, WAIT_S), reader.health()
+
+    def stop(self) -> None:
+        for reader in self.readers.values():
+            reader.stop()
+        for cam in self.cameras.values():
+            close = getattr(cam, "close", None)
+            if close is not None:
+                close()
+        self.pair.stop()
+
+
+def _config(pair: SimulatedPair, data_dir: Path, **view_fields: Any) -> TowerConfig:
+    data = demo_config(pair.scene, pair, data_dir, api_port=1)
+    template = data["views"][0]
+    data["views"] = [{**template, "name": name, **view_fields} for name in VIEWS]
+    return config_from_dict(data, env={}, base_dir=data_dir)
+
+
+def _start_site() -> Site:
+    pair = SimulatedPair(load_scene("demo"), base_port=free_base_port(), password=PASSWORD)
+    pair.start()
+    cfg = _config(pair, Path("/nonexistent"))
+    cams = {"left": cfg.cameras.left, "right": cfg.cameras.right}
+    cameras = {side: build_camera(side, cams[side]) for side in SIDES}
+    readers = {
+        side: RtspReader(
+            side,
+            str(cams[side].rtsp_url),
+            username=cams[side].username,
+            password=cams[side].password.get_secret_value(),
+            **READER_OPTIONS,  # type: ignore[arg-type]
+        ).start()
+        for side in SIDES
+    }
+    return Site(pair, cameras, readers)
+
+
+@pytest.fixture(scope="module")
+def site() -> Iterator[Site]:
+    s = _start_site()
+    try:
+        s.wait_streaming()
+        yield s
+    finally:
+        s.stop()
+
+
+@pytest.fixture
+def make_monitor(tmp_path: Path) -> Iterator[Callable[..., Monitor]]:
+    engines = []
+
+    def make(site: Site, **view_fields: Any) -> Monitor:
+        data_dir = tmp_path / "data"
+        data_dir.mkdir(exist_ok=True)
+        cfg = _config(site.pair, data_dir, **view_fields)
+        assert cfg.storage.database_url is not None
+        upgrade(cfg.storage.database_url)
+        engine = make_engine(cfg.storage.database_url)
+        engines.append(engine)
+        # The sim paints the first frame at a new pose slowly on busy cores: long grab timeout.
+        return Monitor(
+            cfg,
+            make_session_factory(engine),
+            site.cameras,
+            site.readers,
+            params=FAST,
+            grab_timeout_s=30.0,
+        )
+
+    yield make
+    for engine in engines:
+        engine.dispose()
+
+
+def _faults(site: Site, side: str, **changes: Any) -> None:
+    site.pair.cameras[side].faults.update(changes)
+
+
+@pytest.fixture(autouse=True)
+def _clear_faults(request: pytest.FixtureRequest) -> Iterator[None]:
+    yield
+    if "site" in request.fixturenames:
+        s = request.getfixturevalue("site")
+        for side in SIDES:
+            _faults(s, side, auth_fail=False, slow_response_s=0.0)
+
+
+def _device_alarms(monitor: Monitor, code: str) -> list[Alarm]:
+    with monitor.session_factory() as session:
+        stmt = select(Alarm).where(Alarm.kind == "device", Alarm.fingerprint.like(f"%:{code}"))
+        return list(session.scalars(stmt.order_by(Alarm.view)))
+
+
+def _no_secret(*things: object) -> None:
+    for thing in things:
+        text = thing if isinstance(thing, str) else repr(thing)
+        assert PASSWORD not in text, text
+
+
+def _status_json(monitor: Monitor) -> str:
+    return json.dumps(dataclasses.asdict(monitor.status()), default=str)
+
+
+# --- views, flags, busy ----------------------------------------------------------------------
+
+
+def test_unknown_view_and_flags(site: Site, make_monitor: Callable[..., Monitor]) -> None:
+    monitor = make_monitor(site)
+    assert monitor.view_names() == list(VIEWS)
+    for call in (monitor.run_cycle_now, monitor.capture_reference, monitor.calibration_changed):
+        with pytest.raises(UnknownView):
+            call("nope")
+    monitor.flag("span-b", Candidate(uv_left=(100.0, 200.0), source="operator"))
+    pending = {v.name: v.pending_flags for v in monitor.status().views}
+    assert pending == {"span-a": 0, "span-b": 1}
+
+
+def test_a_busy_view_refuses_a_second_run(site: Site, make_monitor: Callable[..., Monitor]) -> None:
+    monitor = make_monitor(site)
+    _faults(site, "left", slow_response_s=1.5)  # the capture holds the view for seconds
+    errors: list[BaseException] = []
+
+    def capture() -> None:
+        try:
+            monitor.capture_reference("span-a")
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    t = threading.Thread(target=capture)
+    t.start()
+    deadline = time.monotonic() + WAIT_S
+    while not next(v for v in monitor.status().views if v.name == "span-a").running:
+        assert time.monotonic() < deadline and t.is_alive()
+        time.sleep(0.02)
+    with pytest.raises(CycleBusy):
+        monitor.run_view_cycle("span-a")
+    with pytest.raises(CycleBusy):
+        monitor.run_cycle_now("span-a")
+    with pytest.raises(CycleBusy):
+        monitor.capture_reference("span-a")
+    t.join(WAIT_S)
+    assert not errors
+    assert not any(v.running for v in monitor.status().views)
+
+
+def test_no_active_calibration_is_a_device_alarm(
+    site: Site, make_monitor: Callable[..., Monitor]
+) -> None:
+    monitor = make_monitor(site)
+    cycle_id = monitor.run_cycle_now("span-a")
+    with monitor.session_factory() as session:
+        cycle = session.get(Cycle, cycle_id)
+        assert cycle is not None
+        assert (cycle.state, cycle.outcome, cycle.trigger) == ("done", "device_fault", "api")
+    alarms = _device_alarms(monitor, "no_active_calibration")
+    assert [(a.view, a.active) for a in alarms] == [("span-a", True)]
+
+
+# --- reference capture -----------------------------------------------------------------------
+
+
+def test_capture_reference_does_not_move_the_heads(
+    site: Site, make_monitor: Callable[..., Monitor]
+) -> None:
+    monitor = make_monitor(site)
+    heads = {side: site.pair.cameras[side].ptz for side in SIDES}
+    homes = {side: heads[side].position() for side in SIDES}
+    try:
+        for side in SIDES:  # off the preset, so a capture that moved them would show it
+            home = homes[side]
+            heads[side].absolute_move(
+                PTZPosition(home.pan_deg + 1.5, home.tilt_deg + 0.8, home.zoom)
+            )
+        deadline = time.monotonic() + WAIT_S
+        while any(h.moving() for h in heads.values()):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        before = {side: heads[side].position() for side in SIDES}
+        capture = monitor.capture_reference("span-a")
+        after = {side: heads[side].position() for side in SIDES}
+    finally:
+        for side in SIDES:
+            heads[side].goto_preset("1")
+    assert after == before
+    w, h = site.pair.scene.image_size
+    for side in SIDES:
+        image = capture.images[side]
+        assert image.shape == (h, w, 3) and image.dtype == np.uint8
+        pose = capture.ptz_poses[side]
+        assert abs(pose["pan_deg"] - before[side].pan_deg) < 0.15
+        assert abs(pose["tilt_deg"] - before[side].tilt_deg) < 0.15
+        assert abs(pose["zoom"] - before[side].zoom) < 0.15
+    assert capture.captured_at.tzinfo is not None
+    assert not monitor.status().views[0].running
+
+
+def test_capture_reference_fails_with_the_reason(
+    site: Site, make_monitor: Callable[..., Monitor]
+) -> None:
+    monitor = make_monitor(site)
+    _faults(site, "right", auth_fail=True)
+    with pytest.raises(CaptureFailed, match="right") as info:
+        monitor.capture_reference("span-b")
+    _no_secret(str(info.value))
+    assert not monitor.status().views[1].running  # the lock was released
+
+
+# --- health ----------------------------------------------------------------------------------
+
+
+def _wait_health(monitor: Monitor, online: bool) -> None:
+    """Run health checks until both cameras are (or one is not) online."""
+    deadline = time.monotonic() + WAIT_S
+    while all(h.online for h in monitor.health_check()) != online:
+        assert time.monotonic() < deadline, monitor.status()
+        time.sleep(0.5)
+
+
+def test_health_check_opens_and_resolves_camera_offline(
+    site: Site, make_monitor: Callable[..., Monitor]
+) -> None:
+    monitor = make_monitor(site)
+    _wait_health(monitor, online=True)
+    assert _device_alarms(monitor, "camera_offline") == []
+    _faults(site, "left", auth_fail=True)
+    health = {h.name: h for h in monitor.health_check()}
+    assert not health["left"].online and health["right"].online
+    assert health["left"].last_error and health["left"].checked_at is not None
+    alarms = _device_alarms(monitor, "camera_offline")
+    assert [(a.view, a.active) for a in alarms] == [(v, True) for v in VIEWS]
+    assert all("left" in a.message for a in alarms)
+    status = monitor.status()
+    _no_secret(status, _status_json(monitor), monitor, *alarms, *(a.message for a in alarms))
+    assert not next(c for c in status.cameras if c.name == "left").online
+    _faults(site, "left", auth_fail=False)
+    _wait_health(monitor, online=True)  # the stream reconnects with backoff
+    alarms = _device_alarms(monitor, "camera_offline")
+    assert [(a.view, a.active) for a in alarms] == [(v, False) for v in VIEWS]
+    assert all(a.resolved_at is not None for a in alarms)
+    health = {h.name: h for h in monitor.status().cameras}
+    assert health["left"].pan_deg is not None and health["left"].stream_state == "streaming"
+
+
+@pytest.mark.slow
+def test_a_stopped_camera_is_offline(make_monitor: Callable[..., Monitor]) -> None:
+    own = _start_site()
+    try:
+        own.wait_streaming()
+        monitor = make_monitor(own)
+        _wait_health(monitor, online=True)
+        own.pair.cameras["right"].stop()
+        _wait_health(monitor, online=False)
+        health = {h.name: h for h in monitor.status().cameras}
+        assert not health["right"].online and health["left"].online
+        assert all(a.active for a in _device_alarms(monitor, "camera_offline"))
+        _no_secret(_status_json(monitor))
+    finally:
+        own.stop()
+
+
+# --- calibrations ----------------------------------------------------------------------------
+
+
+def _calibration_file(site: Site, path: Path) -> Path:
+    """A calibration file of the heads where they stand (the preset), from the pole survey."""
+    survey = survey_where_heads_stand(site.pair, np.random.default_rng(3))
+    write_json_atomic(path, calibration_to_dict(calibrate_survey(survey)))
+    return path
+
+
+def test_a_bad_calibration_file_is_named(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    bad = tmp_path / "broken.json"
+    bad.write_text('{"format": "towerwatch.calibration/1", "image_size": [10]}')
+    monitor = make_monitor(site, calibration_file=str(bad))
+    with pytest.raises(InputError, match="broken.json"):
+        monitor.load_calibration_files()
+
+
+@pytest.mark.slow
+def test_calibration_import_cache_and_unusable_references(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    for side in SIDES:
+        site.pair.cameras[side].ptz.goto_preset("1")
+    cal_path = _calibration_file(site, tmp_path / "span.json")
+    monitor = make_monitor(site, calibration_file=str(cal_path))
+    assert monitor.load_calibration_files() == list(VIEWS)
+    # A camera that refuses us postpones the import; nothing is activated.
+    _faults(site, "left", auth_fail=True)
+    assert monitor.import_pending_calibrations() == {}
+    _faults(site, "left", auth_fail=False)
+    imported: dict[str, int] = {}
+    deadline = time.monotonic() + WAIT_S
+    while set(imported) != set(VIEWS):  # retried, as before each cycle, until the stream is back
+        assert time.monotonic() < deadline, imported
+        imported.update(monitor.import_pending_calibrations())
+    assert monitor.load_calibration_files() == []  # both views have one active now
+
+    first = monitor.run_view_cycle("span-a")
+    assert first.outcome != "device_fault", first.fault
+    with monitor.session_factory() as session:
+        row = calibration_store.get_active_calibration(session, "span-a")
+        assert row is not None and row.id == imported["span-a"]
+        cycle = session.get(Cycle, first.cycle_id)
+        assert cycle is not None and cycle.calibration_id == row.id
+        # Another calibration becomes active behind the monitor's back: the next cycle sees it.
+        now = cycle.started
+        second = calibration_store.add_calibration(
+            session, "span-a", row.document, row.method, row.rms_px, "test", now
+        )
+        calibration_store.activate_calibration(
+            session,
+            second.id,
+            ptz_poses=dict(row.ptz_poses or {}),
+            reference_left_path=str(row.reference_left_path),
+            reference_right_path=str(row.reference_right_path),
+            who="test",
+            at=now,
+        )
+        session.commit()
+        second_id, left_ref = second.id, str(row.reference_left_path)
+    outcome = monitor.run_view_cycle("span-a")
+    with monitor.session_factory() as session:
+        cycle = session.get(Cycle, outcome.cycle_id)
+        assert cycle is not None and cycle.calibration_id == second_id
+
+    # Its reference frame goes missing: after calibration_changed the cycle reports it.
+    (monitor.data_dir / left_ref).unlink()
+    monitor.calibration_changed("span-a")
+    broken = monitor.run_view_cycle("span-a")
+    assert broken.outcome == "device_fault"
+    problems = monitor.status().extra["calibration_problems"]
+    assert "reference frame" in problems["span-a"]
+    alarms = _device_alarms(monitor, "no_active_calibration")
+    assert [(a.view, a.active) for a in alarms] == [("span-a", True)]
+    assert "reference frame" in alarms[0].message
