@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from datetime import UTC, datetime
 
 import numpy as np
@@ -273,6 +274,38 @@ def test_one_object_seen_twice_in_a_cycle_gives_one_decision(t220: ThresholdsCon
         assert len(result.decisions) == 1
         assert result.decisions[0].severity == "critical"
         assert result.decisions[0].clearance_m == 3.0
+
+
+def test_points_across_a_cell_border_in_one_cycle_share_a_fingerprint(
+    t220: ThresholdsConfig,
+) -> None:
+    # 1.9 and 2.1 m lie in different 2 m cells; without history they would open two alarms.
+    a = obj(clr(distance=4.5), xy=(1.9, 5.0))
+    b = obj(clr(distance=3.0), xy=(2.1, 5.0))
+    result = evaluate_cycle("v", [a, b], t220)
+    assert len(result.decisions) == 1
+    assert result.decisions[0].clearance_m == 3.0
+    far = obj(clr(distance=3.0), xy=(9.0, 5.0))
+    assert len(evaluate_cycle("v", [a, far], t220).decisions) == 2
+
+
+def test_points_of_one_group_share_one_decision_however_far_apart(t220: ThresholdsConfig) -> None:
+    # A crane: its hook and its jib tip lie metres apart but are one object.
+    hook = replace(obj(clr(distance=9.0), xy=(-12.0, 258.0)), group="baseline:0")
+    jib = replace(obj(clr(distance=3.0), xy=(-6.0, 250.0)), group="baseline:0")
+    other = replace(obj(clr(distance=5.0), xy=(-6.5, 250.5)), group="baseline:1")
+    result = evaluate_cycle("v", [hook, jib], t220)
+    assert len(result.decisions) == 1
+    assert result.decisions[0].clearance_m == 3.0
+    assert result.decisions[0].fingerprint == clearance_fingerprint("v", -12.0, 258.0)
+    assert len(evaluate_cycle("v", [hook, other], t220).decisions) == 2
+
+
+def test_a_refused_point_of_a_group_holds_the_group_fingerprint(t220: ThresholdsConfig) -> None:
+    good = replace(obj(clr(distance=3.0), xy=(0.5, 0.5)), group="g")
+    shaky = replace(obj(clr(distance=3.0, sd=5.0), xy=(20.0, 20.0)), group="g")
+    result = evaluate_cycle("v", [good, shaky], t220)
+    assert [r.fingerprint for r in result.refusals] == [result.decisions[0].fingerprint]
 
 
 # ---------------------------------------------------------------- storage mapping

@@ -158,7 +158,7 @@ class BaselineDetector:
         cal = inp.calibration
         out: list[Candidate] = []
         refused: dict[str, int] = {}
-        for region in left_regions[: p.max_regions]:
+        for k, region in enumerate(left_regions[: p.max_regions]):
             for uv in self._points(left_gray, region):
                 m = match_along_epipolar(
                     left_gray, right_gray, uv, cal.left, cal.right, depths, p.match
@@ -178,6 +178,7 @@ class BaselineDetector:
                         source="baseline",
                         score=m.score,
                         sigma_px=m.sigma_px,
+                        group=f"baseline:{k}",  # one changed region, one object
                     )
                 )
         logger.info(

@@ -45,6 +45,7 @@ class Candidate:
     source: str = "detector"  # "operator", "ml:<name>", "baseline", ...
     score: float | None = None
     sigma_px: float | None = None  # 1-sigma of the pixel pair, when the source estimated it
+    group: str | None = None  # candidates of one object share it (and then one alarm)
 
     def __post_init__(self) -> None:
         if (self.uv_left is None) == (self.box_left is None):

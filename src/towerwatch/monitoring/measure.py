@@ -137,7 +137,9 @@ def measure_candidates(
             failed.append(NotMeasured(cand, uv_left, "clearance", str(exc)))
             continue
         X_gcs = (float(X[0]), float(X[1]), float(X[2]))
-        obj = MeasuredObject(cand.object_class, X_gcs, cov, clearance, height_m=X_gcs[2])
+        obj = MeasuredObject(
+            cand.object_class, X_gcs, cov, clearance, height_m=X_gcs[2], group=cand.group
+        )
         sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         measured.append(
             Measured(

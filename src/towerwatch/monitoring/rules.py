@@ -26,8 +26,10 @@ counts towards resolving an open alarm at that place.
 
 Fingerprints: `clearance_fingerprint` (view + GCS ground cell of `cell_m`) with hysteresis: a
 point within `snap_radius_m` of an already open alarm of the view (positions passed in as
-`known`) takes that alarm's fingerprint, so measurement noise near a cell border does not split
-one object into two alarms.
+`known`), or of a point placed earlier in the same cycle, takes that fingerprint, so
+measurement noise near a cell border does not split one object into two alarms. Points of one
+`group` (one object, as its detector saw it) all take the fingerprint of the group's first
+point.
 
 A cycle with any device fault yields no clearance decisions and must not be counted as a clear
 cycle (`CycleResult.clearance_evaluated` is False).
@@ -37,7 +39,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from typing import Literal
 
@@ -99,6 +101,7 @@ class MeasuredObject:
     cov_gcs: ArrayLike  # 3x3 covariance of X_gcs, m^2
     clearance: Clearance  # to the nearest conductor, with sigmas
     height_m: float  # height of the top point above ground
+    group: str | None = None  # points of one object (e.g. one changed region) share a group
 
 
 @dataclass(frozen=True)
@@ -359,8 +362,15 @@ def evaluate_cycle(
         return CycleResult(view, False, device=device_decisions(view, fault_list))
     by_fingerprint: dict[str, Decision] = {}
     refusals: list[Refusal] = []
+    placed: dict[str, tuple[float, float]] = dict(known or {})  # grows with this cycle's points
+    group_fingerprint: dict[str, str] = {}
     for obj in objects:
-        verdict = decide_object(view, obj, thresholds, known, params)
+        verdict = decide_object(view, obj, thresholds, placed, params)
+        if verdict.fingerprint is not None and obj.group is not None:
+            first = group_fingerprint.setdefault(obj.group, verdict.fingerprint)
+            verdict = replace(verdict, fingerprint=first)
+        if verdict.fingerprint is not None and verdict.fingerprint not in placed:
+            placed[verdict.fingerprint] = (float(obj.X_gcs[0]), float(obj.X_gcs[1]))
         if isinstance(verdict, Refusal):
             refusals.append(verdict)
             continue
