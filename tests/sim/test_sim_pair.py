@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from towerwatch.capture.rtsp_reader import RtspReader, StreamState
+from towerwatch.devices.base import PTZPosition
 from towerwatch.devices.isapi import IsapiCamera
 from towerwatch.devices.onvif import OnvifPTZCamera
 from towerwatch.devices.verify import wait_for_preset
@@ -167,3 +168,13 @@ def test_isapi_snapshot_fallback_reads_the_rendered_view(pair: SimulatedPair) ->
             reader.stop()
     assert frame is not None and frame.image.shape == (1080, 1920, 3)
     assert float(np.std(frame.image)) > 10
+
+
+def test_control_state_answers_while_a_head_moves(pair: SimulatedPair) -> None:
+    # The PTZ model's times are numpy floats: /state once failed with "bool is not JSON".
+    cam = pair.cameras["left"]
+    cam.ptz.absolute_move(PTZPosition(cam.ptz.position().pan_deg + 5.0, 3.0, 3.0))
+    cam.ptz.goto_preset("1")  # lands with numpy pointing noise
+    with urllib.request.urlopen(pair.ready_line()["control"] + "/state", timeout=5) as r:
+        state = json.loads(r.read())
+    assert state["cameras"]["left"]["moving"] is True

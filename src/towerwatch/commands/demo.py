@@ -110,6 +110,7 @@ def _make_keys(database_url: str) -> dict[str, str]:
 def run(args: argparse.Namespace) -> None:
     """Start everything, print the ready line, serve until SIGTERM or SIGINT."""
     from towerwatch.app import Daemon
+    from towerwatch.commands.run import LOG_FORMAT
     from towerwatch.config.loader import load_config
     from towerwatch.sim.cameras import SimulatedPair
     from towerwatch.sim.demo_site import (
@@ -148,6 +149,9 @@ def run(args: argparse.Namespace) -> None:
         write_atomic(config_path, text.encode())
         config = load_config(config_path)
         daemon = Daemon(config)
+        daemon.check_inputs()  # a busy --port: exit 2 with one line
+        logging.basicConfig(level=config.log_level, format=LOG_FORMAT, stream=sys.stderr)
+        logging.getLogger("apscheduler").setLevel(logging.WARNING)
         daemon.start()
         api = f"http://127.0.0.1:{args.port}"
         assert config.storage.database_url is not None

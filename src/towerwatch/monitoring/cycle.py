@@ -427,6 +427,7 @@ class _Run:
             min_sigma_px=p.min_sigma_px,
             match_params=p.match,
             view=self.name,
+            corridor_m=(view.corridor_near_m, view.corridor_far_m),
         )
 
     def rules(self) -> None:

@@ -45,7 +45,7 @@ class NotMeasured:
 
     candidate: Candidate
     uv_left: tuple[float, float]
-    stage: str  # "match", "triangulation", "clearance"
+    stage: str  # "match", "triangulation", "clearance", "consistency"
     reason: str
 
 
@@ -91,8 +91,15 @@ def measure_candidates(
     min_sigma_px: float = 0.3,
     match_params: MatchParams | None = None,
     view: str = "",
+    corridor_m: tuple[float, float] | None = None,
 ) -> tuple[list[Measured], list[NotMeasured]]:
-    """Match, triangulate (drift-corrected `calibration`, GCS) and measure each candidate."""
+    """Match, triangulate (drift-corrected `calibration`, GCS) and measure each candidate.
+
+    With `corridor_m` (near, far: ground distance from the cameras, metres), points outside
+    the watched corridor, and points far from the depth of the rest of their group (a
+    mismatch on a repetitive structure puts one point of an object at the wrong range), are
+    not measured.
+    """
     grays: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None
     measured: list[Measured] = []
     failed: list[NotMeasured] = []
@@ -152,6 +159,8 @@ def measure_candidates(
                 (float(sig[0]), float(sig[1]), float(sig[2])),
             )
         )
+    if corridor_m is not None:
+        measured = _consistent(measured, failed, calibration, corridor_m)
     for nm in failed:
         logger.info(
             "view %s: %s candidate at (%.1f, %.1f) not measured (%s): %s",
@@ -163,6 +172,46 @@ def measure_candidates(
             nm.reason,
         )
     return measured, failed
+
+
+GROUP_DEPTH_TOLERANCE_M = 15.0
+GROUP_DEPTH_TOLERANCE_FRACTION = 0.15
+
+
+def _consistent(
+    measured: list[Measured],
+    failed: list[NotMeasured],
+    calibration: StereoCalibration,
+    corridor_m: tuple[float, float],
+) -> list[Measured]:
+    """The measured points inside the corridor and at their group's range; the rest to failed."""
+    near_m, far_m = corridor_m
+    base_xy = 0.5 * (calibration.left.center_gcs[:2] + calibration.right.center_gcs[:2])
+
+    def range_m(m: Measured) -> float:
+        return float(np.hypot(*(np.asarray(m.obj.X_gcs[:2]) - base_xy)))
+
+    by_group: dict[str, list[float]] = {}
+    for m in measured:
+        if m.obj.group is not None:
+            by_group.setdefault(m.obj.group, []).append(range_m(m))
+    kept: list[Measured] = []
+    for m in measured:
+        d = range_m(m)
+        if not near_m <= d <= far_m:
+            reason = f"at {d:.0f} m, outside the watched corridor ({near_m:.0f}-{far_m:.0f} m)"
+            failed.append(NotMeasured(m.candidate, m.uv_left, "consistency", reason))
+            continue
+        ranges = by_group.get(m.obj.group or "", [])
+        if len(ranges) >= 2:
+            median = float(np.median(ranges))
+            tol = max(GROUP_DEPTH_TOLERANCE_M, GROUP_DEPTH_TOLERANCE_FRACTION * median)
+            if abs(d - median) > tol:
+                reason = f"at {d:.0f} m, but its object stands at {median:.0f} m: a mismatch"
+                failed.append(NotMeasured(m.candidate, m.uv_left, "consistency", reason))
+                continue
+        kept.append(m)
+    return kept
 
 
 def run_detectors(

@@ -27,6 +27,13 @@ logger = logging.getLogger(__name__)
 _MAX_BODY = 64 * 1024
 
 
+def _plain(value: Any) -> Any:
+    """numpy scalars (the PTZ model's times and angles) as Python values for JSON."""
+    if hasattr(value, "item"):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+
+
 class _Handler(BaseHTTPRequestHandler):
     server: _Server
 
@@ -34,7 +41,7 @@ class _Handler(BaseHTTPRequestHandler):
         logger.debug("sim control: %s", format % args)
 
     def _answer(self, code: int, body: Any) -> None:
-        raw = json.dumps(body).encode()
+        raw = json.dumps(body, default=_plain).encode()
         self.send_response(code)
         self.send_header("Content-Type", "application/json")
         self.send_header("Content-Length", str(len(raw)))
@@ -114,7 +121,7 @@ class _Server(ThreadingHTTPServer):
             pos = cam.ptz.position()
             cams[side] = {
                 "position": asdict(pos),
-                "moving": cam.ptz.moving(),
+                "moving": bool(cam.ptz.moving()),
                 "faults": cam.faults.snapshot(),
             }
         return {"cameras": cams, "obstacles": [asdict(o) for o in self.pair.scene.obstacles]}

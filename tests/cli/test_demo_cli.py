@@ -1,0 +1,202 @@
+"""`towerwatch demo` end to end: ready line, a crane alarm through the API, ack, resolve, stop.
+
+The whole product runs in a subprocess on the simulated pair (real ONVIF, ISAPI and RTSP on
+loopback, SQLite in tmp_path); the test talks to it only through its API and the simulator's
+control endpoint, as a user would.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import requests
+
+CYCLE_INTERVAL_S = 10.0
+ALARM_DEADLINE_S = 120.0  # the issue's promise: an alarm within two minutes
+
+
+def _free_ports() -> tuple[int, int]:
+    """(API port, simulator base port) with the simulator's offsets free now."""
+    rng = np.random.default_rng()
+    for _ in range(50):
+        base = int(rng.integers(20000, 60000))
+        socks: list[socket.socket] = []
+        try:
+            for off in (0, 1, 2, 10, 11, 12, 20, 40):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", base + off))
+            return base + 40, base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+class Demo:
+    """A running `towerwatch demo` and what its ready line said."""
+
+    def __init__(self, proc: subprocess.Popen[str], ready: dict[str, Any], base: int, log: Path):
+        self.proc, self.ready, self.base, self.log = proc, ready, base, log
+
+    def get(self, role: str, path: str, **params: Any) -> requests.Response:
+        headers = {"Authorization": f"Bearer {self.ready['keys'][role]}"}
+        return requests.get(
+            f"{self.ready['api']}{path}", headers=headers, params=params, timeout=30
+        )
+
+    def post(self, role: str, path: str, body: Any) -> requests.Response:
+        headers = {"Authorization": f"Bearer {self.ready['keys'][role]}"}
+        return requests.post(f"{self.ready['api']}{path}", headers=headers, json=body, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Demo]:
+    workdir = tmp_path_factory.mktemp("demo")
+    port, base = _free_ports()
+    log = workdir / "demo.log"
+    argv = [
+        sys.executable,
+        "-m",
+        "towerwatch.cli",
+        "demo",
+        "--workdir",
+        str(workdir),
+        "--port",
+        str(port),
+        "--sim-base-port",
+        str(base),
+        "--interval-s",
+        str(CYCLE_INTERVAL_S),
+        "--crane-delay-s",
+        "5",
+    ]
+    with log.open("w") as err:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
+        try:
+            line = proc.stdout.readline() if proc.stdout else ""
+            if not line:
+                proc.wait(timeout=30)
+                pytest.fail(f"demo exited {proc.returncode}: {log.read_text()[-3000:]}")
+            yield Demo(proc, json.loads(line), base, log)
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def _wait_for(fn: Any, deadline_s: float, what: str) -> Any:
+    t_end = time.monotonic() + deadline_s
+    while time.monotonic() < t_end:
+        value = fn()
+        if value:
+            return value
+        time.sleep(1.0)
+    pytest.fail(f"{what} within {deadline_s:.0f} s")
+
+
+def test_ready_line_names_the_api_and_one_key_per_role(demo: Demo) -> None:
+    assert demo.ready["api"].startswith("http://127.0.0.1:")
+    assert set(demo.ready["keys"]) == {"viewer", "operator", "admin"}
+    assert requests.get(demo.ready["api"] + "/healthz", timeout=5).json() == {"status": "ok"}
+    cals = demo.get("viewer", "/api/v1/calibrations").json()["items"]
+    active = [c for c in cals if c["active"]]
+    assert len(active) == 1 and active[0]["view"] == "span-ahead"  # calibrated via the admin API
+
+
+def test_the_crane_raises_a_clearance_alarm_within_two_minutes(demo: Demo) -> None:
+    def clearance_alarms() -> list[dict[str, Any]]:
+        r = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
+        assert r.status_code == 200
+        items: list[dict[str, Any]] = r.json()["items"]
+        return items
+
+    alarms = _wait_for(clearance_alarms, ALARM_DEADLINE_S, "no clearance alarm")
+    alarm = alarms[0]
+    assert alarm["view"] == "span-ahead"
+    assert alarm["conductor"] == "A"  # the crane stands beside phase A
+    x, y, _ = alarm["position_gcs"]
+    assert -35.0 < x < -5.0 and 230.0 < y < 275.0, alarm["position_gcs"]  # on the crane
+    assert alarm["clearance_m"] < 15.0  # inside the 220 kV protection zone
+    snap = demo.get("viewer", f"/api/v1/alarms/{alarm['id']}/snapshot")
+    assert snap.status_code == 200 and snap.headers["content-type"] == "image/jpeg"
+    assert snap.content[:2] == b"\xff\xd8"
+    assert (
+        demo.post("viewer", f"/api/v1/alarms/{alarm['id']}/ack", {"comment": "x"}).status_code
+        == 403
+    )
+    acked = demo.post("operator", f"/api/v1/alarms/{alarm['id']}/ack", {"comment": "crew called"})
+    assert acked.status_code == 200 and acked.json()["acknowledged"] is True
+    assert acked.json()["active"] is True  # acknowledged and active are separate
+    status = demo.get("viewer", "/api/v1/status").json()
+    assert "sim-Passw0rd" not in json.dumps(status)
+
+
+def test_the_alarm_resolves_after_the_crane_leaves_and_sigterm_stops_cleanly(demo: Demo) -> None:
+    control = f"http://127.0.0.1:{demo.base + 20}"
+
+    def crane_arrived() -> bool:
+        state = requests.get(f"{control}/state", timeout=10).json()
+        crane = next(o for o in state["obstacles"] if o["name"] == "crane")
+        return bool(crane["foot_gcs"] == [-24.0, 250.0, 0.0])
+
+    _wait_for(crane_arrived, 60.0, "the demo crane did not arrive")  # else it drives back in
+    assert requests.delete(f"{control}/scene/obstacles/crane", timeout=10).status_code == 200
+
+    def resolved() -> bool:
+        r = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
+        return r.status_code == 200 and r.json()["items"] == []
+
+    _wait_for(resolved, 6 * CYCLE_INTERVAL_S + 30.0, "the clearance alarm did not resolve")
+    gone = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="resolved").json()
+    assert gone["items"] and all(a["resolved_at"] for a in gone["items"])
+    demo.proc.send_signal(signal.SIGTERM)
+    assert demo.proc.wait(timeout=60) == 0, demo.log.read_text()[-3000:]
+    db = next(Path(demo.log.parent).glob("*.sqlite3"))
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        running = conn.execute("SELECT count(*) FROM cycles WHERE state = 'running'").fetchone()
+        assert running[0] == 0
+    assert "Traceback" not in demo.log.read_text()
+
+
+def test_demo_refuses_a_port_clash_in_one_line(tmp_path: Path) -> None:
+    port, base = _free_ports()
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "towerwatch.cli",
+            "demo",
+            "--workdir",
+            str(tmp_path),
+            "--port",
+            str(base + 1),
+            "--sim-base-port",
+            str(base),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ},
+        check=False,
+    )
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "collides" in result.stderr
