@@ -36,7 +36,8 @@ bench: $(STAMP) system-deps
 	{ printf '# Benchmarks\n\nRegenerate with `make bench` (about 5 minutes). Medians; ratios are measured in one run.\n\n'; \
 	  $(BIN)/python benchmarks/run_geometry.py --seeds 100; \
 	  $(BIN)/python benchmarks/run_capture.py; \
-	  $(BIN)/python benchmarks/run_render.py; } > docs/benchmarks.md.tmp
+	  $(BIN)/python benchmarks/run_render.py; \
+	  $(BIN)/python benchmarks/run_cycle.py --cycles 20; } > docs/benchmarks.md.tmp
 	mv docs/benchmarks.md.tmp docs/benchmarks.md
 
 # Debian packages the tests use: ffmpeg (ffprobe checks the simulated RTSP stream).

@@ -290,7 +290,7 @@ def main() -> None:
         f'Outcomes: {seen}. Live "capture" waits for a pair of frames that arrived after both',
         "presets were verified: up to one frame interval (100 ms at the sim's 10 fps, 40 ms at",
         "25 fps) plus transport and decoding. The two registrations run in parallel threads;",
-        'each recomputes the corners of its unchanged reference frame every cycle. "storage" is',
+        'the reference frames\' corners are computed once and cached. "storage" is',
         "the one final transaction (measurements, alarm upsert, clear counts, device alarms, the",
         'cycle row and its commit); the stored row\'s own "storage" figure stops before the row.',
         "",

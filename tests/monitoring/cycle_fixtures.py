@@ -343,7 +343,11 @@ class Rig:
 
 
 def build_rig(
-    ends: dict[str, Any], data_dir: Path, scene: Scene, pair: SimulatedPair | None = None
+    ends: dict[str, Any],
+    data_dir: Path,
+    scene: Scene,
+    pair: SimulatedPair | None = None,
+    database_url: str | None = None,
 ) -> Rig:
     """Adapters, readers, grabber and a migrated database for the cameras of a ready line."""
     host, port = ends["left"]["onvif"].split("/")[2].split(":")
@@ -364,7 +368,7 @@ def build_rig(
     }
     grabber = PairGrabber(readers["left"], readers["right"], max_skew_s=0.1, timeout_s=20.0)
     data_dir.mkdir(parents=True, exist_ok=True)
-    url = f"sqlite:///{data_dir / 'towerwatch.sqlite3'}"
+    url = database_url or f"sqlite:///{data_dir / 'towerwatch.sqlite3'}"
     upgrade(url)
     view = ViewConfig(
         name=VIEW,
@@ -388,13 +392,15 @@ def build_rig(
     )
 
 
-def start_rig(data_dir: Path, scene: Scene | None = None, fps: float = 10.0) -> Rig:
+def start_rig(
+    data_dir: Path, scene: Scene | None = None, fps: float = 10.0, database_url: str | None = None
+) -> Rig:
     """Start the simulated pair in this process, and a rig on it under data_dir."""
     scene = scene or load_scene("demo")
     pair = SimulatedPair(scene, base_port=free_base_port(), fps=fps)
     pair.start()
     try:
-        return build_rig(pair.ready_line()["cameras"], data_dir, scene, pair)
+        return build_rig(pair.ready_line()["cameras"], data_dir, scene, pair, database_url)
     except BaseException:
         pair.stop()
         raise
