@@ -42,9 +42,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parents[1] / "tests" / "monitoring"))
-from cycle_fixtures import FAST, VIEW, Rig, build_rig, free_base_port  # noqa: E402
+sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
+from cycle_fixtures import FAST, VIEW, Rig, build_rig  # noqa: E402
 from machine import machine  # noqa: E402
 
+from net_support import free_base_port  # noqa: E402
 from towerwatch.capture.pair import FramePair  # noqa: E402
 from towerwatch.devices.base import PTZPosition, PTZStatus  # noqa: E402
 from towerwatch.geometry.camera import project  # noqa: E402

@@ -11,6 +11,7 @@ import os
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from sqlalchemy import create_engine, text
@@ -59,3 +60,14 @@ def pg_schema() -> Iterator[str]:
         with admin.begin() as conn:
             conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
         admin.dispose()
+
+
+@contextmanager
+def empty_database(backend: str, directory: Path) -> Iterator[str]:
+    """The URL of a new, empty (unmigrated) database of the backend."""
+    if backend == "sqlite":
+        yield f"sqlite:///{directory / f'tw-{uuid.uuid4().hex[:8]}.db'}"
+    else:
+        require_postgres()
+        with pg_schema() as url:
+            yield url

@@ -29,26 +29,6 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def free_base_port() -> int:
-    """A base port whose ONVIF/ISAPI/RTSP/control offsets are all free now."""
-    rng = np.random.default_rng()
-    for _ in range(50):
-        base = int(rng.integers(20000, 60000))
-        socks: list[socket.socket] = []
-        try:
-            for off in (0, 1, 2, 10, 11, 12, 20):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + off))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
-
-
 def calibration_file(pair: SimulatedPair, path: Path, seed: int = 3) -> Path:
     """A calibration file of the simulated heads where they stand, from the pole survey."""
     survey = survey_where_heads_stand(pair, np.random.default_rng(seed))

@@ -27,12 +27,12 @@ from daemon_helpers import (
     NotifyListener,
     calibration_file,
     config_dict,
-    free_base_port,
     free_port,
     write_config,
 )
 from sqlalchemy import select
 
+from net_support import free_base_port
 from towerwatch.app import (
     CURSOR_KEY_BYTES,
     ensure_bootstrap_key,

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -19,32 +18,19 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import requests
+
+from net_support import SIM_OFFSETS, free_base_port
 
 CYCLE_INTERVAL_S = 10.0
 ALARM_DEADLINE_S = 120.0  # the issue's promise: an alarm within two minutes
 
 
 def _free_ports() -> tuple[int, int]:
-    """(API port, simulator base port) with the simulator's offsets free now."""
-    rng = np.random.default_rng()
-    for _ in range(50):
-        base = int(rng.integers(20000, 60000))
-        socks: list[socket.socket] = []
-        try:
-            for off in (0, 1, 2, 10, 11, 12, 20, 40):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + off))
-            return base + 40, base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
+    """(API port, simulator base port) with the simulator's offsets and base + 40 free now."""
+    base = free_base_port((*SIM_OFFSETS, 40))
+    return base + 40, base
 
 
 class Demo:

@@ -10,7 +10,6 @@ frames grabbed at that pose, stored and activated through `storage.calibrations`
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -21,6 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from net_support import free_base_port
 from towerwatch.capture.pair import PairGrabber
 from towerwatch.capture.rtsp_reader import RtspReader, StreamState
 from towerwatch.config.models import ThresholdsConfig, ViewConfig, default_threshold_tree
@@ -61,26 +61,6 @@ READER_OPTIONS: dict[str, float] = {
 }
 # Cycle parameters for the sim: its heads report the pose at once, so a short settle is enough.
 FAST = CycleParams(settle_s=0.3, poll_s=0.1, move_timeout_s=10.0, grab_timeout_s=20.0)
-
-
-def free_base_port() -> int:
-    """A base port whose ONVIF/ISAPI/RTSP/control offsets are all free now."""
-    rng = np.random.default_rng()
-    for _ in range(50):
-        base = int(rng.integers(20000, 60000))
-        socks: list[socket.socket] = []
-        try:
-            for off in (0, 1, 2, 10, 11, 12, 20):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + off))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 def conductors_of(scene: Scene) -> tuple[Catenary, ...]:

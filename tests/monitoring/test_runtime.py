@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from cycle_fixtures import READER_OPTIONS, free_base_port
+from cycle_fixtures import READER_OPTIONS
 from sqlalchemy import select
 
+from net_support import free_base_port
 from towerwatch.app import build_camera
 from towerwatch.capture.rtsp_reader import RtspReader, StreamState
 from towerwatch.config.loader import config_from_dict

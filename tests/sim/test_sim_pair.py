@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import urllib.error
@@ -15,6 +14,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from net_support import free_base_port
 from towerwatch.capture.rtsp_reader import RtspReader, StreamState
 from towerwatch.devices.base import PTZPosition
 from towerwatch.devices.isapi import IsapiCamera
@@ -24,29 +24,9 @@ from towerwatch.sim.cameras import SimulatedPair
 from towerwatch.sim.scene import load_scene
 
 
-def _free_base_port() -> int:
-    """A base port whose ONVIF/ISAPI/RTSP/control offsets are all free now."""
-    rng = np.random.default_rng()
-    for _ in range(50):
-        base = int(rng.integers(20000, 60000))
-        socks: list[socket.socket] = []
-        try:
-            for off in (0, 1, 2, 10, 11, 12, 20):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + off))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
-
-
 @pytest.fixture(scope="module")
 def pair() -> Iterator[SimulatedPair]:
-    p = SimulatedPair(load_scene("demo"), base_port=_free_base_port(), fps=5.0)
+    p = SimulatedPair(load_scene("demo"), base_port=free_base_port(), fps=5.0)
     p.start()
     yield p
     p.stop()
@@ -124,7 +104,7 @@ def test_control_endpoint_refuses_unknown_switches(pair: SimulatedPair) -> None:
 
 @pytest.mark.slow
 def test_sim_cameras_command_prints_the_ready_line_and_stops_on_sigterm() -> None:
-    base = _free_base_port()
+    base = free_base_port()
     proc = subprocess.Popen(
         [
             sys.executable,

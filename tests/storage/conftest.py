@@ -8,31 +8,19 @@ TOWERWATCH_REQUIRE_POSTGRES=1 (CI). test_storage.py keeps its own copies of thes
 
 from __future__ import annotations
 
-import uuid
 from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import pytest
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from pg_support import pg_schema, require_postgres
+from pg_support import empty_database
 from towerwatch.storage import migrate
 from towerwatch.storage.engine import make_engine
 
 BACKENDS = ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
-
-
-@contextmanager
-def empty_database(backend: str, directory: Path) -> Iterator[str]:
-    """The URL of a new, empty (unmigrated) database of the backend."""
-    if backend == "sqlite":
-        yield f"sqlite:///{directory / f'tw-{uuid.uuid4().hex[:8]}.db'}"
-    else:
-        require_postgres()
-        with pg_schema() as url:
-            yield url
 
 
 @pytest.fixture(scope="session", params=BACKENDS)

@@ -7,22 +7,17 @@ TOWERWATCH_REQUIRE_POSTGRES=1 (CI).
 
 from __future__ import annotations
 
-import functools
-import os
-import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import Engine, create_engine, inspect, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import inspect
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from pg_support import empty_database
 from towerwatch.storage import migrate
 from towerwatch.storage.alarms import (
     AlarmFilters,
@@ -39,98 +34,9 @@ from towerwatch.storage.alarms import (
 from towerwatch.storage.engine import make_engine
 from towerwatch.storage.models import Alarm, Audit, Base, Calibration, Cycle, Measurement
 
-PG_URL = os.environ.get(
-    "TOWERWATCH_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
 KEY = b"test-cursor-key"
 T0 = datetime(2025, 6, 1, 12, 0, tzinfo=UTC)
 TABLES = {"alarms", "api_keys", "audit", "calibrations", "cycles", "measurements"}
-
-
-@functools.cache
-def _postgres_problem() -> str | None:
-    """Why PostgreSQL cannot be used (probed once per test session), or None."""
-    try:
-        engine = create_engine(PG_URL, connect_args={"connect_timeout": 3})
-        with engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
-        engine.dispose()
-    except Exception as exc:  # any connection failure means "no server" here
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        return f"PostgreSQL unreachable at {PG_URL}: {type(exc).__name__}: {first_line}"
-    return None
-
-
-def _require_postgres() -> None:
-    """Skip (or, under TOWERWATCH_REQUIRE_POSTGRES=1, fail) when PostgreSQL is unreachable."""
-    reason = _postgres_problem()
-    if reason is not None:
-        if os.environ.get("TOWERWATCH_REQUIRE_POSTGRES") == "1":
-            pytest.fail(f"TOWERWATCH_REQUIRE_POSTGRES=1 but {reason}", pytrace=False)
-        pytest.skip(reason)
-
-
-@contextmanager
-def _pg_schema() -> Iterator[str]:
-    """A URL whose connections use a fresh, empty schema; dropped afterwards."""
-    schema = f"tw_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_URL)
-    with admin.begin() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    try:
-        url = make_url(PG_URL).update_query_dict({"options": f"-csearch_path={schema}"})
-        yield url.render_as_string(hide_password=False)
-    finally:
-        with admin.begin() as conn:
-            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
-
-
-@contextmanager
-def _empty_database(backend: str, directory: Path) -> Iterator[str]:
-    if backend == "sqlite":
-        yield f"sqlite:///{directory / f'tw-{uuid.uuid4().hex[:8]}.db'}"
-    else:
-        _require_postgres()
-        with _pg_schema() as url:
-            yield url
-
-
-BACKENDS = ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
-
-
-@pytest.fixture(scope="session", params=BACKENDS)
-def backend(request: pytest.FixtureRequest) -> str:
-    return str(request.param)
-
-
-@pytest.fixture(scope="session")
-def migrated_url(backend: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A database migrated to head once per test session and backend."""
-    with _empty_database(backend, tmp_path_factory.mktemp("db")) as url:
-        migrate.upgrade(url)
-        yield url
-
-
-@pytest.fixture(scope="session")
-def engine(migrated_url: str) -> Iterator[Engine]:
-    eng = make_engine(migrated_url)
-    yield eng
-    eng.dispose()
-
-
-@pytest.fixture
-def session(engine: Engine) -> Iterator[Session]:
-    """A session inside an outer transaction rolled back after the test."""
-    connection = engine.connect()
-    outer = connection.begin()
-    db = Session(bind=connection, join_transaction_mode="create_savepoint")
-    try:
-        yield db
-    finally:
-        db.close()
-        outer.rollback()
-        connection.close()
 
 
 def _obs(
@@ -156,7 +62,7 @@ def _obs(
 
 
 def test_migrations_empty_to_head_and_back(backend: str, tmp_path: Path) -> None:
-    with _empty_database(backend, tmp_path) as url:
+    with empty_database(backend, tmp_path) as url:
         assert migrate.current_revision(url) is None
         migrate.upgrade(url)
         assert migrate.current_revision(url) == migrate.head_revision()
