@@ -297,8 +297,14 @@ def test_points_of_one_group_share_one_decision_however_far_apart(t220: Threshol
     result = evaluate_cycle("v", [hook, jib], t220)
     assert len(result.decisions) == 1
     assert result.decisions[0].clearance_m == 3.0
-    assert result.decisions[0].fingerprint == clearance_fingerprint("v", -12.0, 258.0)
+    # The worst point's cell: the alarm stores that point, so it snaps back next cycle.
+    assert result.decisions[0].fingerprint == clearance_fingerprint("v", -6.0, 250.0)
     assert len(evaluate_cycle("v", [hook, other], t220).decisions) == 2
+    # A member near an open alarm keeps the group on that alarm, whatever the order.
+    known = {"v:clearance:-6:129": (-12.3, 258.2)}
+    for order in ([hook, jib], [jib, hook]):
+        (decision,) = evaluate_cycle("v", order, t220, known=known).decisions
+        assert decision.fingerprint == "v:clearance:-6:129" and decision.clearance_m == 3.0
 
 
 def test_a_refused_point_of_a_group_holds_the_group_fingerprint(t220: ThresholdsConfig) -> None:

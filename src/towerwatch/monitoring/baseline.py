@@ -75,6 +75,23 @@ def _near_change(changed: NDArray[np.uint8], uv: tuple[float, float], radius_px:
     return u0 < u1 and v0 < v1 and bool(changed[v0:v1, u0:u1].any())
 
 
+def _side_extremes(region: ChangedRegion, upper_fraction: float) -> list[tuple[float, float]]:
+    """Leftmost and rightmost pixels of the region's upper part: the tips of a jib or a boom.
+
+    A horizontal member is ambiguous along a near-horizontal epipolar line everywhere but at
+    its end, where the window holds the member's end against the background.
+    """
+    u0, v0, u1, v1 = region.bbox_px
+    split = int(v0 + upper_fraction * (v1 - v0)) + 1
+    vs, us = np.nonzero(region.mask[v0:split, u0:u1])
+    if us.size == 0:
+        return []
+    out = []
+    for k in (int(np.argmin(us)), int(np.argmax(us))):
+        out.append((float(us[k] + u0), float(vs[k] + v0)))
+    return out
+
+
 class BaselineDetector:
     """Changed regions in both images, matched along epipolar curves; see the module doc."""
 
@@ -105,6 +122,7 @@ class BaselineDetector:
         points = [region.top_uv]
         if p.points_per_region == 1:
             return points
+        points.extend(_side_extremes(region, p.upper_fraction))
         # on the region's box only: the corner measure over the whole frame costs 30 ms
         h, w = gray.shape
         u0, v0, u1, v1 = region.bbox_px

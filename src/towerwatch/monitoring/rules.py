@@ -343,6 +343,40 @@ def _worse(a: Decision, b: Decision) -> Decision:
     return a if key(a) >= key(b) else b
 
 
+def _group_fingerprints(
+    objects: Sequence[MeasuredObject],
+    verdicts: list[Decision | Refusal],
+    known: Mapping[str, tuple[float, float]],
+) -> list[Decision | Refusal]:
+    """One fingerprint per group: an open alarm a member snapped to, else its worst member's.
+
+    The alarm stores its worst point, so next cycle the worst member snaps back to it even
+    when the group's other points (or their order) change.
+    """
+    chosen: dict[str, str] = {}
+    for group in {o.group for o in objects if o.group is not None}:
+        members = [v for o, v in zip(objects, verdicts, strict=True) if o.group == group]
+        with_fp = [v for v in members if v.fingerprint is not None]
+        if not with_fp:
+            continue
+        decisions = [v for v in with_fp if isinstance(v, Decision)]
+        snapped = [v for v in decisions if v.fingerprint in known]
+        pool = snapped or decisions
+        if pool:
+            best = min(pool, key=lambda d: d.conservative_clearance_m)
+            chosen[group] = best.fingerprint
+        else:  # only refusals: hold the first one's place
+            fingerprint = with_fp[0].fingerprint
+            assert fingerprint is not None
+            chosen[group] = fingerprint
+    return [
+        replace(v, fingerprint=chosen[o.group])
+        if o.group is not None and o.group in chosen and v.fingerprint is not None
+        else v
+        for o, v in zip(objects, verdicts, strict=True)
+    ]
+
+
 def evaluate_cycle(
     view: str,
     objects: Sequence[MeasuredObject],
@@ -360,17 +394,18 @@ def evaluate_cycle(
     fault_list = list(faults)
     if fault_list:
         return CycleResult(view, False, device=device_decisions(view, fault_list))
+    known_now = dict(known or {})
+    verdicts = [decide_object(view, obj, thresholds, known_now, params) for obj in objects]
+    verdicts = _group_fingerprints(objects, verdicts, known_now)
     by_fingerprint: dict[str, Decision] = {}
     refusals: list[Refusal] = []
-    placed: dict[str, tuple[float, float]] = dict(known or {})  # grows with this cycle's points
-    group_fingerprint: dict[str, str] = {}
-    for obj in objects:
-        verdict = decide_object(view, obj, thresholds, placed, params)
-        if verdict.fingerprint is not None and obj.group is not None:
-            first = group_fingerprint.setdefault(obj.group, verdict.fingerprint)
-            verdict = replace(verdict, fingerprint=first)
-        if verdict.fingerprint is not None and verdict.fingerprint not in placed:
-            placed[verdict.fingerprint] = (float(obj.X_gcs[0]), float(obj.X_gcs[1]))
+    placed = dict(known_now)  # grows with this cycle's points, so neighbours share a cell
+    for obj, verdict in zip(objects, verdicts, strict=True):
+        if obj.group is None and verdict.fingerprint is not None:
+            x, y = float(obj.X_gcs[0]), float(obj.X_gcs[1])
+            fingerprint = assign_fingerprint(view, x, y, placed, params)
+            verdict = replace(verdict, fingerprint=fingerprint)
+            placed.setdefault(fingerprint, (x, y))
         if isinstance(verdict, Refusal):
             refusals.append(verdict)
             continue
