@@ -16,6 +16,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from towerwatch.api.deps import CHALLENGE, key_from_header
 from towerwatch.api.metrics import build_registry
+from towerwatch.api.readcache import ReadCache
 from towerwatch.api.routes import admin, alarms, calibrations, cycles, flags, metrics, status
 from towerwatch.api.schemas import Health
 from towerwatch.monitoring.service import MonitorService
@@ -166,6 +167,7 @@ def create_app(
         version="1",
     )
     app.state.session_factory = session_factory
+    app.state.read_cache = ReadCache(session_factory)
     app.state.cursor_key = cursor_key
     app.state.monitor = monitor
     app.state.data_dir = data_dir

@@ -7,11 +7,12 @@ dependency first, so a caller without a valid key gets 401/403 before anything e
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.security.utils import get_authorization_scheme_param
@@ -20,6 +21,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from towerwatch.monitoring.service import MonitorService
 from towerwatch.storage.apikeys import authenticate, role_at_least
 from towerwatch.storage.models import ROLES, ApiKey
+
+if TYPE_CHECKING:
+    from towerwatch.api.readcache import ReadCache
 
 _bearer = HTTPBearer(
     auto_error=False, scheme_name="ApiKey", description="`Authorization: Bearer <api key>`"
@@ -49,7 +53,7 @@ def get_session(request: Request) -> Iterator[Session]:
         session.close()
 
 
-def get_cursor_key(request: Request) -> bytes:
+async def get_cursor_key(request: Request) -> bytes:
     """The HMAC key that signs pagination cursors."""
     key: bytes = request.app.state.cursor_key
     return key
@@ -85,11 +89,26 @@ DataDirDep = Annotated[Path | None, Depends(get_data_dir)]
 _Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def current_key(session: SessionDep, credentials: _Credentials) -> ApiKey:
-    """The caller's live API key; 401 if the key is missing, unknown or revoked."""
+def _lookup_key(factory: sessionmaker[Session], token: str) -> ApiKey | None:
+    with factory.begin() as session:
+        return authenticate(session, token)
+
+
+async def current_key(request: Request, credentials: _Credentials) -> ApiKey:
+    """The caller's live API key; 401 if the key is missing, unknown or revoked.
+
+    Served from the app's read cache (1 s) when it can; else checked in a short transaction
+    of its own in a worker thread, so no pooled connection is held across threads.
+    """
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing API key", _CHALLENGE)
-    key = authenticate(session, credentials.credentials)
+    cache: ReadCache = request.app.state.read_cache
+    token = credentials.credentials
+    factory = request.app.state.session_factory
+    found = await cache.fetch(
+        ("key", token), lambda: run_in_threadpool(_lookup_key, factory, token)
+    )
+    key = found if isinstance(found, ApiKey) else None
     if key is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown or revoked API key", _CHALLENGE)
     return key
@@ -106,12 +125,12 @@ def key_from_header(
         return authenticate(session, token)
 
 
-def require_role(min_role: str) -> Callable[[ApiKey], ApiKey]:
+def require_role(min_role: str) -> Callable[[ApiKey], Coroutine[Any, Any, ApiKey]]:
     """A dependency answering the caller's key if its role is min_role or above, else 403."""
     if min_role not in ROLES:
         raise ValueError(f"unknown role {min_role!r}")
 
-    def dependency(key: Annotated[ApiKey, Depends(current_key)]) -> ApiKey:
+    async def dependency(key: Annotated[ApiKey, Depends(current_key)]) -> ApiKey:
         if not role_at_least(key.role, min_role):
             raise HTTPException(status.HTTP_403_FORBIDDEN, f"role {min_role} or above required")
         return key

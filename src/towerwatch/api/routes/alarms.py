@@ -5,9 +5,11 @@ from __future__ import annotations
 import logging
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from pydantic import AwareDatetime
+from pydantic import AwareDatetime, TypeAdapter
+from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api.deps import CursorKeyDep, DataDirDep, OperatorKey, SessionDep, ViewerKey
 from towerwatch.api.files import JPEG_RESPONSE, jpeg_response, read_confined
@@ -47,9 +49,12 @@ def _query_error(field: str, message: str, value: object) -> RequestValidationEr
     )
 
 
-@router.get("", summary="List alarms, newest first")
-def list_alarms_route(
-    session: SessionDep,
+_ALARM_LIST = TypeAdapter(AlarmList)
+
+
+@router.get("", summary="List alarms, newest first", response_model=AlarmList)
+async def list_alarms_route(
+    request: Request,
     cursor_key: CursorKeyDep,
     _key: ViewerKey,
     kind: AlarmKind | None = None,
@@ -61,7 +66,7 @@ def list_alarms_route(
     until: Annotated[AwareDatetime | None, Query(description="first seen at or before")] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE)] = 50,
     cursor: Annotated[str | None, Query(max_length=512)] = None,
-) -> AlarmList:
+) -> Response:
     """Alarms matching every given filter, newest (last seen) first, one page at a time."""
     if since is not None and until is not None and since > until:
         raise _query_error("since", "since must not be after until", since.isoformat())
@@ -79,10 +84,30 @@ def list_alarms_route(
         since=since,
         until=until,
     )
-    page = list_alarms(session, filters, limit, cursor, cursor_key)
-    return AlarmList(
-        items=[Alarm.from_row(row) for row in page.items], next_cursor=page.next_cursor
+    cache = request.app.state.read_cache
+    factory = request.app.state.session_factory
+    body = await cache.fetch(
+        ("alarms", filters, limit, cursor),
+        lambda: run_in_threadpool(_alarm_page_json, factory, filters, limit, cursor, cursor_key),
     )
+    return Response(body, media_type="application/json")
+
+
+def _alarm_page_json(
+    factory: sessionmaker[Session],
+    filters: AlarmFilters,
+    limit: int,
+    cursor: str | None,
+    cursor_key: bytes,
+) -> bytes:
+    """One page as JSON bytes, read and encoded in one worker thread."""
+    with factory.begin() as session:
+        page = list_alarms(session, filters, limit, cursor, cursor_key)
+        return _ALARM_LIST.dump_json(
+            AlarmList(
+                items=[Alarm.from_row(row) for row in page.items], next_cursor=page.next_cursor
+            )
+        )
 
 
 @router.get("/{alarm_id}", summary="One alarm with its measurement history", responses=_NOT_FOUND)

@@ -1,0 +1,109 @@
+"""Short-lived in-process caches of the hot read path: API keys by digest, alarm list pages.
+
+Entries live at most ``ttl_s`` (1 s): a key revoked or an alarm written by another process
+is seen within that. Writes through this process's session factory (cycles, acks, key
+revocation) bump a generation that drops every entry at once, so read-your-writes holds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from sqlalchemy import event, inspect
+from sqlalchemy.orm import Session, sessionmaker
+
+from towerwatch.storage.models import Alarm, ApiKey
+
+DEFAULT_TTL_S = 1.0
+MAX_ENTRIES = 1024
+
+
+class ReadCache:
+    """A TTL cache dropped whole when this process commits a change to alarms or API keys."""
+
+    def __init__(
+        self, session_factory: sessionmaker[Session], ttl_s: float = DEFAULT_TTL_S
+    ) -> None:
+        self.ttl_s = ttl_s
+        self.generation = 0
+        self._entries: dict[Any, tuple[int, float, Any]] = {}
+        self._lock = threading.Lock()
+        self._pending: dict[Any, asyncio.Future[Any]] = {}
+        event.listen(session_factory, "after_flush", self._after_flush)
+        event.listen(session_factory, "after_commit", self._after_commit)
+        event.listen(session_factory, "after_bulk_update", self._after_bulk)
+
+    @staticmethod
+    def _after_flush(session: Session, _ctx: Any) -> None:
+        for obj in (*session.new, *session.dirty, *session.deleted):
+            if isinstance(obj, Alarm | ApiKey) and not (
+                isinstance(obj, ApiKey) and _only_last_used(obj)
+            ):
+                session.info["readcache_stale"] = True
+                return
+
+    @staticmethod
+    def _after_bulk(update_context: Any) -> None:
+        update_context.session.info["readcache_stale"] = True
+
+    def _after_commit(self, session: Session) -> None:
+        if session.info.pop("readcache_stale", False):
+            with self._lock:
+                self.generation += 1
+                self._entries.clear()
+
+    async def fetch(self, key: Any, compute: Callable[[], Awaitable[Any]]) -> Any:
+        """The cached value of key, else compute() once for every concurrent caller (None is
+        returned and not cached)."""
+        value = self.get(key)
+        if value is not None:
+            return value
+        pending = self._pending.get(key)
+        if pending is not None:
+            return await asyncio.shield(pending)
+        generation = self.generation
+        future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        self._pending[key] = future
+        try:
+            value = await compute()
+        except BaseException as exc:
+            future.set_exception(exc)
+            future.exception()  # retrieved: no "never retrieved" warning without waiters
+            raise
+        else:
+            future.set_result(value)
+        finally:
+            del self._pending[key]
+        if value is not None:
+            self.put(key, value, generation)
+        return value
+
+    def get(self, key: Any) -> Any | None:
+        """The cached value of key, or None when absent, expired or from an older generation."""
+        entry = self._entries.get(key)
+        if entry is None:
+            return None
+        generation, expires, value = entry
+        if generation != self.generation or time.monotonic() > expires:
+            return None
+        return value
+
+    def put(self, key: Any, value: Any, generation: int) -> None:
+        """Store value computed under `generation` (read before the database was asked)."""
+        with self._lock:
+            if generation != self.generation:
+                return  # a write landed meanwhile: the value may be stale already
+            if len(self._entries) >= MAX_ENTRIES:
+                self._entries.clear()
+            self._entries[key] = (generation, time.monotonic() + self.ttl_s, value)
+
+
+def _only_last_used(key: ApiKey) -> bool:
+    """Whether the key's pending change is only its (throttled) last-used time."""
+    state = inspect(key)
+    changed = {a.key for a in state.attrs if a.history.has_changes()}
+    return changed <= {"last_used"}
