@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint reproduce bench clean system-deps
+.PHONY: test demo lint reproduce bench bench-deps clean system-deps
 
 DEMO_DIR ?= .demo
 DEMO_PORT ?= 8080
@@ -32,12 +32,13 @@ reproduce: $(STAMP)
 	$(BIN)/towerwatch reproduce --out report
 
 # Every benchmark prints its Markdown section; together they make docs/benchmarks.md.
-bench: $(STAMP) system-deps
-	{ printf '# Benchmarks\n\nRegenerate with `make bench` (about 5 minutes). Medians; ratios are measured in one run.\n\n'; \
+bench: $(STAMP) system-deps bench-deps
+	{ printf '# Benchmarks\n\nRegenerate with `make bench` (about 15 minutes). Medians; ratios are measured in one run.\n\n'; \
 	  $(BIN)/python benchmarks/run_geometry.py --seeds 100; \
 	  $(BIN)/python benchmarks/run_capture.py; \
 	  $(BIN)/python benchmarks/run_render.py; \
-	  $(BIN)/python benchmarks/run_cycle.py --cycles 20; } > docs/benchmarks.md.tmp
+	  $(BIN)/python benchmarks/run_cycle.py --cycles 20; \
+	  $(BIN)/python benchmarks/run_api.py; } > docs/benchmarks.md.tmp
 	mv docs/benchmarks.md.tmp docs/benchmarks.md
 
 # Debian packages the tests use: ffmpeg (ffprobe checks the simulated RTSP stream).
@@ -49,3 +50,10 @@ system-deps:
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache report build src/*.egg-info
+
+# wrk drives the API benchmark (benchmarks/run_api.py); only `make bench` needs it.
+bench-deps:
+	@command -v wrk >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    apt-get update -qq && apt-get install -y -qq --no-install-recommends wrk >/dev/null; \
+	  else echo "wrk missing: run 'sudo apt-get install wrk' (benchmarks/run_api.py needs it)"; fi; }
