@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -11,6 +12,9 @@ from api_fakes import (
     FakeMonitor,
     auth,
     count_rows,
+    database_copy,
+    migrate_template,
+    seed_keys,
 )
 from fastapi.testclient import TestClient
 from sqlalchemy import select
@@ -22,6 +26,22 @@ from towerwatch.storage.models import ApiKey, Audit, Cycle
 VIEW = "span12"
 FLAGS = f"/api/v1/views/{VIEW}/flags"
 RUN = "/api/v1/admin/cycles"
+
+
+@pytest.fixture(scope="module")
+def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return migrate_template(tmp_path_factory.mktemp("flags"))
+
+
+@pytest.fixture
+def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
+    with database_copy(template_db, tmp_path) as f:
+        yield f
+
+
+@pytest.fixture
+def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
+    return seed_keys(factory)
 
 
 @pytest.fixture

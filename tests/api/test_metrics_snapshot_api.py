@@ -4,6 +4,7 @@ snapshots confined to data_dir."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from api_fakes import (
     add_cycle,
     auth,
     database_copy,
+    migrate_template,
     seed_keys,
 )
 from fastapi.testclient import TestClient
@@ -33,6 +35,29 @@ from towerwatch.storage.alarms import (
 from towerwatch.storage.models import Alarm
 
 METRICS = "/metrics"
+
+
+@pytest.fixture(scope="module")
+def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return migrate_template(tmp_path_factory.mktemp("metrics"))
+
+
+@pytest.fixture
+def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
+    with database_copy(template_db, tmp_path) as f:
+        yield f
+
+
+@pytest.fixture
+def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
+    return seed_keys(factory)
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path) -> Path:
+    path = tmp_path / "data"
+    path.mkdir()
+    return path
 
 
 def _clearance(fingerprint: str, severity: str, snapshot_path: str | None = None):
