@@ -31,12 +31,12 @@ from towerwatch.storage.calibrations import (
     activate_calibration,
     add_calibration,
     get_calibration,
+    reference_path,
 )
 from towerwatch.storage.models import Calibration, utcnow
 
 logger = logging.getLogger(__name__)
 
-REFERENCE_DIR = "calibrations"
 SIDES = ("left", "right")
 
 
@@ -81,15 +81,6 @@ def store_upload(
         who=who,
         at=at,
     )
-
-
-def reference_path(calibration_id: int, side: str) -> str:
-    """Where a calibration's reference frame lives, relative to data_dir.
-
-    >>> reference_path(12, "left")
-    'calibrations/cal-12.left.png'
-    """
-    return f"{REFERENCE_DIR}/cal-{calibration_id}.{side}.png"
 
 
 def _png(image: Any, side: str) -> bytes:

@@ -509,7 +509,7 @@ class Monitor:
                 "config",
                 now,
             )
-            paths = {side: f"calibrations/cal-{row.id}.{side}.png" for side in SIDES}
+            paths = {side: calibration_store.reference_path(row.id, side) for side in SIDES}
             for side in SIDES:
                 write_atomic(self.data_dir / paths[side], _png(capture.images[side], side))
             calibration_store.activate_calibration(

@@ -166,3 +166,15 @@ def activate_calibration(
         ",".join(str(row.id) for row in previous) or "none",
     )
     return target
+
+
+REFERENCE_DIR = "calibrations"
+
+
+def reference_path(calibration_id: int, side: str) -> str:
+    """Where a calibration's reference frame lives, relative to data_dir.
+
+    >>> reference_path(12, "left")
+    'calibrations/cal-12.left.png'
+    """
+    return f"{REFERENCE_DIR}/cal-{calibration_id}.{side}.png"
