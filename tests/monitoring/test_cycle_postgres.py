@@ -58,8 +58,8 @@ def test_a_crane_alarm_is_raised_updated_and_resolved_on_postgresql(rig: Rig) ->
     finally:
         rig.sim.put_obstacle(parked)
     rig.flush_frames()
-    (alarm,) = [a for a in _alarms(rig, "clearance") if a.count >= 2]
-    assert alarm.conductor == "A" and alarm.active
+    updated = [a for a in _alarms(rig, "clearance") if a.count >= 2]  # one per crane region
+    assert updated and all(a.conductor == "A" and a.active for a in updated)
     for _ in range(FAST.resolve_after_n):
         assert run_cycle(ctx, active).outcome == "clear"
     assert not [a for a in _alarms(rig, "clearance") if a.active]
