@@ -511,11 +511,22 @@ def test_bad_ack_body_is_422_never_5xx(client: TestClient, seed: Seed, body: byt
 
 
 @pytest.mark.parametrize("body", [b'{"comment": "\xff\xfe"}', b"[" * 5000 + b"]" * 5000])
-def test_undecodable_ack_body_is_400_never_5xx(client: TestClient, seed: Seed, body: bytes) -> None:
-    # Not UTF-8 / nested past the JSON parser's recursion limit: FastAPI answers 400.
+def test_undecodable_ack_body_is_422_naming_the_body(
+    client: TestClient, seed: Seed, body: bytes
+) -> None:
+    # Not UTF-8 / nested past the JSON parser's recursion limit: FastAPI's own answer is a 400;
+    # ours is the 422 every other unusable body gets, and a 401 without a live key.
     headers = {**_auth(seed.tokens["operator"]), "Content-Type": "application/json"}
     response = client.post(f"{LIST}/{seed.ids['crane']}/ack", content=body, headers=headers)
-    assert response.status_code == 400, response.text
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"][0]["loc"] == ["body"]
+    anonymous = client.post(
+        f"{LIST}/{seed.ids['crane']}/ack",
+        content=body,
+        headers={"Content-Type": "application/json"},
+    )
+    assert anonymous.status_code == 401
+    assert client.get(f"{LIST}/999999", headers=_auth(seed.tokens["viewer"])).status_code == 404
 
 
 def test_oversized_body_is_413(client: TestClient, seed: Seed) -> None:

@@ -9,9 +9,11 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from towerwatch.api.deps import CHALLENGE, key_from_header
@@ -132,6 +134,24 @@ async def validation_error_handler(request: Request, exc: Exception) -> JSONResp
     return JSONResponse({"detail": detail}, status_code=422)
 
 
+_FASTAPI_BODY_ERROR = "There was an error parsing the body"
+
+
+async def http_error_handler(request: Request, exc: Exception) -> Response:
+    """FastAPI's own 400 for a body it cannot decode (not UTF-8, nested too deep) becomes the
+    422 naming `body` that every other unusable body gets; other HTTP errors pass unchanged."""
+    assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 400 and exc.detail == _FASTAPI_BODY_ERROR:
+        error = {
+            "type": "json_invalid",
+            "loc": ("body",),
+            "msg": "the body is not JSON in UTF-8 (or nests too deep)",
+            "input": None,
+        }
+        return await validation_error_handler(request, RequestValidationError([error]))
+    return await http_exception_handler(request, exc)
+
+
 def _content_length(scope: Scope) -> int | None:
     for name, value in scope.get("headers", ()):
         if name == b"content-length":
@@ -176,6 +196,7 @@ def create_app(
     app.state.metrics_registry = build_registry(session_factory, monitor)
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
+    app.add_exception_handler(StarletteHTTPException, http_error_handler)
 
     @app.get("/healthz", tags=["health"])
     def healthz() -> Health:
