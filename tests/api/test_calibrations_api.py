@@ -31,6 +31,11 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api import create_app
+from towerwatch.storage.alarms import (
+    ClearanceObservation,
+    clearance_fingerprint,
+    upsert_clearance_alarm,
+)
 from towerwatch.storage.calibrations import add_calibration, get_active_calibration
 from towerwatch.storage.models import Audit, Calibration
 
@@ -385,3 +390,48 @@ def test_reactivating_switches_back(
     with factory() as s:
         assert get_active_calibration(s, VIEW).id == first  # type: ignore[union-attr]
         assert s.get(Calibration, second).active is False  # type: ignore[union-attr]
+
+
+def test_activation_over_an_active_clearance_alarm_needs_force(
+    client: TestClient,
+    tokens: dict[str, str],
+    factory: sessionmaker[Session],
+    monitor: FakeMonitor,
+    data_dir: Path,
+    survey,
+) -> None:
+    old = _seed_active(client, tokens, survey)
+    new = _upload(client, tokens, survey).json()["id"]
+    with factory() as s:
+        upsert_clearance_alarm(
+            s,
+            ClearanceObservation(
+                view=VIEW,
+                fingerprint=clearance_fingerprint(VIEW, -24.0, 250.0),
+                severity="critical",
+                clearance_m=3.7,
+                height_m=21.0,
+                position_gcs=(-24.0, 250.0, 21.0),
+                seen_at=T0,
+                conductor="A",
+            ),
+        )
+        s.commit()
+    notified = len(monitor.changed)
+    refused = _activate(client, tokens, new)
+    assert refused.status_code == 409, refused.text
+    assert "1 active clearance alarm" in refused.json()["detail"]
+    assert "force=true" in refused.json()["detail"]
+    with factory() as s:
+        assert get_active_calibration(s, VIEW).id == old  # type: ignore[union-attr]
+    assert not (data_dir / f"calibrations/cal-{new}.left.png").exists()
+    assert len(monitor.changed) == notified
+    forced = client.post(
+        f"{UPLOAD}/{new}/activate", params={"force": "true"}, headers=auth(tokens["admin"])
+    )
+    assert forced.status_code == 200, forced.text
+    with factory() as s:
+        assert get_active_calibration(s, VIEW).id == new  # type: ignore[union-attr]
+        audit = s.scalars(select(Audit).where(Audit.action == "calibration.activate")).all()
+        assert audit[-1].details["forced_over_alarms"] == 1  # type: ignore[index]
+        assert "forced_over_alarms" not in audit[0].details  # type: ignore[operator]

@@ -1,4 +1,4 @@
-"""`towerwatch demo` end to end: ready line, a crane alarm through the API, ack, resolve, stop.
+"""`towerwatch demo` end to end: ready line, a crane alarm, ack, resolve, recalibration, stop.
 
 The whole product runs in a subprocess on the simulated pair (real ONVIF, ISAPI and RTSP on
 loopback, SQLite in tmp_path); the test talks to it only through its API and the simulator's
@@ -18,13 +18,20 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import requests
 
 from net_support import SIM_OFFSETS, free_base_port
+from towerwatch.devices.base import PTZPosition
+from towerwatch.formats.survey_file import survey_to_dict
+from towerwatch.sim.demo_site import survey_seen_by
+from towerwatch.sim.optics import camera_at
+from towerwatch.sim.scene import load_scene
 
 CYCLE_INTERVAL_S = 10.0
 ALARM_DEADLINE_S = 120.0  # the issue's promise: an alarm within two minutes
+VIEW = "span-ahead"
 
 
 def _free_ports() -> tuple[int, int]:
@@ -45,9 +52,11 @@ class Demo:
             f"{self.ready['api']}{path}", headers=headers, params=params, timeout=30
         )
 
-    def post(self, role: str, path: str, body: Any) -> requests.Response:
+    def post(self, role: str, path: str, body: Any, **params: Any) -> requests.Response:
         headers = {"Authorization": f"Bearer {self.ready['keys'][role]}"}
-        return requests.post(f"{self.ready['api']}{path}", headers=headers, json=body, timeout=60)
+        return requests.post(
+            f"{self.ready['api']}{path}", headers=headers, json=body, params=params, timeout=60
+        )
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +144,48 @@ def test_the_crane_raises_a_clearance_alarm_within_two_minutes(demo: Demo) -> No
     assert "sim-Passw0rd" not in json.dumps(status)
 
 
-def test_the_alarm_resolves_after_the_crane_leaves_and_sigterm_stops_cleanly(demo: Demo) -> None:
+def _survey_where_the_heads_stand(demo: Demo) -> dict[str, Any]:
+    """A fresh pole survey from the heads' poses as the simulator's control endpoint reports."""
+    control = f"http://127.0.0.1:{demo.base + 20}"
+
+    def still() -> dict[str, Any] | None:
+        state: dict[str, Any] = requests.get(f"{control}/state", timeout=10).json()
+        return None if any(c["moving"] for c in state["cameras"].values()) else state
+
+    state = _wait_for(still, 30.0, "the heads did not come to rest")
+    scene = load_scene("demo")
+    left, right = (
+        camera_at(spec, PTZPosition(**state["cameras"][side]["position"]))
+        for side, spec in (("left", scene.left), ("right", scene.right))
+    )
+    return survey_to_dict(survey_seen_by(scene, left, right, np.random.default_rng(77)))
+
+
+def _upload_fresh_survey(demo: Demo) -> int:
+    upload = demo.post(
+        "admin", "/api/v1/admin/calibrations", _survey_where_the_heads_stand(demo), view=VIEW
+    )
+    assert upload.status_code == 201, upload.text
+    assert upload.json()["active"] is False
+    return int(upload.json()["id"])
+
+
+def _active_calibration(demo: Demo) -> int:
+    items = demo.get("viewer", "/api/v1/calibrations").json()["items"]
+    return int(next(c["id"] for c in items if c["active"]))
+
+
+def test_recalibration_is_refused_while_the_crane_alarm_is_active(demo: Demo) -> None:
+    old = _active_calibration(demo)
+    new = _upload_fresh_survey(demo)
+    activated = demo.post("admin", f"/api/v1/admin/calibrations/{new}/activate", None)
+    # References taken now would contain the crane and hide it from the detector.
+    assert activated.status_code == 409, activated.text
+    assert "active clearance alarm" in activated.json()["detail"]
+    assert _active_calibration(demo) == old
+
+
+def test_the_alarm_resolves_after_the_crane_leaves(demo: Demo) -> None:
     control = f"http://127.0.0.1:{demo.base + 20}"
 
     def crane_arrived() -> bool:
@@ -153,6 +203,25 @@ def test_the_alarm_resolves_after_the_crane_leaves_and_sigterm_stops_cleanly(dem
     _wait_for(resolved, 6 * CYCLE_INTERVAL_S + 30.0, "the clearance alarm did not resolve")
     gone = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="resolved").json()
     assert gone["items"] and all(a["resolved_at"] for a in gone["items"])
+
+
+def test_recalibrating_on_the_clear_corridor_switches_the_running_daemon(demo: Demo) -> None:
+    old = _active_calibration(demo)
+    new = _upload_fresh_survey(demo)
+    forbidden = demo.post("operator", f"/api/v1/admin/calibrations/{new}/activate", None)
+    assert forbidden.status_code == 403
+    activated = demo.post("admin", f"/api/v1/admin/calibrations/{new}/activate", None)
+    assert activated.status_code == 200, activated.text
+    assert _active_calibration(demo) == new != old
+    cycle = demo.post("admin", "/api/v1/admin/cycles", {"view": VIEW})
+    assert cycle.status_code == 200, cycle.text
+    body = cycle.json()
+    assert body["calibration_id"] == new
+    assert body["outcome"] == "clear", body  # measured with the new calibration, no fault
+    assert body["registration_residual_px"] < 0.5
+
+
+def test_sigterm_stops_cleanly(demo: Demo) -> None:
     demo.proc.send_signal(signal.SIGTERM)
     assert demo.proc.wait(timeout=60) == 0, demo.log.read_text()[-3000:]
     db = next(Path(demo.log.parent).glob("*.sqlite3"))

@@ -26,6 +26,7 @@ from towerwatch.geometry.calibrate import CalibrateOptions, Method, calibrate_su
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.errors import GeometryError, one_line
 from towerwatch.monitoring.service import MonitorError, MonitorService, ReferenceCapture
+from towerwatch.storage.alarms import open_clearance_positions
 from towerwatch.storage.calibrations import (
     CalibrationNotFound,
     activate_calibration,
@@ -50,6 +51,14 @@ class ActivationFailed(RuntimeError):
 
 class CalibrationUnusable(ValueError):
     """The stored calibration cannot serve the cameras as they are (bad document, frame size)."""
+
+
+class CorridorNotClear(RuntimeError):
+    """The view has active clearance alarms: reference frames taken now would hide the object.
+
+    The references are the clear corridor the detectors compare with; an object in them
+    stops being seen, and its alarm would resolve by itself after a few clear cycles.
+    """
 
 
 def calibrate_upload(document: Any, method: Method, regulate_focal: bool) -> StereoCalibration:
@@ -138,11 +147,13 @@ def activate_with_references(
     data_dir: Path,
     calibration_id: int,
     who: str,
+    force: bool = False,
 ) -> Calibration:
     """Capture references, store them, activate the calibration, tell the daemon.
 
-    Raises CalibrationNotFound, CalibrationUnusable, the monitor's UnknownView / CycleBusy /
-    CaptureFailed, or ActivationFailed; in each case nothing is activated. Commits the
+    Raises CalibrationNotFound, CalibrationUnusable, CorridorNotClear (unless `force`), the
+    monitor's UnknownView / CycleBusy / CaptureFailed, or ActivationFailed; in each case
+    nothing is activated. Commits the
     session twice: before blocking on the cameras (so the request holds no database lock
     meanwhile), and after the activation (so the daemon reloads the new calibration, not
     the old one).
@@ -155,6 +166,13 @@ def activate_with_references(
     except GeometryError as exc:
         raise CalibrationUnusable(f"calibration {calibration_id}: {exc}") from exc
     view = row.view
+    open_alarms = open_clearance_positions(session, view)
+    if open_alarms and not force:
+        raise CorridorNotClear(
+            f"view {view} has {len(open_alarms)} active clearance alarm(s): reference frames "
+            "taken now would hide the object from the detectors; clear the corridor (or "
+            "resolve the alarms) first, or pass force=true"
+        )
     session.commit()
     capture = monitor.capture_reference(view)
     paths = write_reference_frames(data_dir, calibration_id, cal, capture)
@@ -166,11 +184,21 @@ def activate_with_references(
         reference_right_path=paths["right"],
         who=who,
         at=utcnow(),
+        forced_over_alarms=len(open_alarms),
     )
     session.commit()
     try:
         monitor.calibration_changed(view)
     except MonitorError as exc:  # the activation is committed: report it, not this
         logger.error("view %s: daemon not told of calibration %d: %s", view, calibration_id, exc)
+    if open_alarms:
+        logger.warning(
+            "view %s: calibration %d activated by %s with force despite %d active clearance "
+            "alarm(s)",
+            view,
+            calibration_id,
+            who,
+            len(open_alarms),
+        )
     logger.info("view %s: calibration %d active, references in %s", view, calibration_id, paths)
     return activated

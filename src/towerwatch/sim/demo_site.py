@@ -18,7 +18,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from towerwatch.geometry.camera import depth_m, project
+from towerwatch.geometry.camera import Camera, depth_m, project
 from towerwatch.geometry.survey import Survey, SurveyPoint
 from towerwatch.sim.cameras import SimulatedPair
 from towerwatch.sim.observe import pole_markers
@@ -135,13 +135,19 @@ def survey_where_heads_stand(
 
     sigma_px 0.2 stands for subpixel marker centroids (the paper clicked at about 0.5-1 px).
     """
-    scene = pair.scene
     cams = {side: camera_at(cam.spec, cam.ptz.position()) for side, cam in pair.cameras.items()}
+    return survey_seen_by(pair.scene, cams["left"], cams["right"], rng, sigma_px)
+
+
+def survey_seen_by(
+    scene: Scene, left: Camera, right: Camera, rng: np.random.Generator, sigma_px: float = 0.2
+) -> Survey:
+    """The scene's pole survey projected by two cameras, pixels with noise sigma_px."""
     w, h = scene.image_size
     points = []
     for marker_id, pole, X in pole_markers(scene):
         uv: dict[str, tuple[float, float] | None] = {}
-        for side, cam in cams.items():
+        for side, cam in (("left", left), ("right", right)):
             uv[side] = None
             if depth_m(cam, X)[0] > 0:
                 p = project(cam, X)[0] + rng.normal(0.0, sigma_px, 2)

@@ -110,9 +110,11 @@ def activate_calibration(
     reference_right_path: str,
     who: str,
     at: datetime,
+    forced_over_alarms: int = 0,
 ) -> Calibration:
     """Make a calibration its view's active one (the previous one is deactivated first);
-    audit row "calibration.activate"."""
+    audit row "calibration.activate" (with `forced_over_alarms`, the active clearance alarms
+    an admin activated over, when there were any)."""
     left = relative_data_path(reference_left_path, "reference_left_path")
     right = relative_data_path(reference_right_path, "reference_right_path")
     if not isinstance(ptz_poses, dict):
@@ -155,6 +157,7 @@ def activate_calibration(
             "previous": [row.id for row in previous],
             "reference_left_path": left,
             "reference_right_path": right,
+            **({"forced_over_alarms": forced_over_alarms} if forced_over_alarms else {}),
         },
         at=at,
     )

@@ -19,6 +19,7 @@ from towerwatch.api.deps import (
 from towerwatch.api.recalibration import (
     ActivationFailed,
     CalibrationUnusable,
+    CorridorNotClear,
     SurveyRejected,
     activate_with_references,
     calibrate_upload,
@@ -133,8 +134,9 @@ def upload_calibration_route(
     responses={
         404: {"description": "no calibration has this id"},
         409: {
-            "description": "the view is busy or not configured, the calibration document is "
-            "unusable, or the cameras' frame size is not the calibration's"
+            "description": "the view is busy or not configured, it has active clearance "
+            "alarms (see force), the calibration document is unusable, or the cameras' frame "
+            "size is not the calibration's"
         },
         **_NO_DAEMON,
     },
@@ -145,23 +147,33 @@ def activate_calibration_route(
     monitor: MonitorDep,
     data_dir: DataDirDep,
     calibration_id: CalibrationId,
+    force: Annotated[
+        bool,
+        Query(
+            description="activate even though the view has active clearance alarms (the "
+            "object then becomes part of the reference frames and stops being detected)"
+        ),
+    ] = False,
 ) -> CalibrationDetail:
     """Record the cameras' current frames and PTZ poses with the calibration, activate it.
 
-    The cameras are not moved: point them at the view's presets first. On any failure the
+    The cameras are not moved: point them at the view's presets first. The corridor must be
+    clear: with active clearance alarms the answer is 409 unless `force`. On any failure the
     previously active calibration stays active.
     """
     if data_dir is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "no data directory configured")
     try:
-        row = activate_with_references(session, monitor, data_dir, calibration_id, key.name)
+        row = activate_with_references(
+            session, monitor, data_dir, calibration_id, key.name, force=force
+        )
     except CalibrationNotFound as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no calibration {calibration_id}") from exc
     except UnknownView as exc:
         raise HTTPException(
             status.HTTP_409_CONFLICT, f"the daemon has no view of calibration {calibration_id}"
         ) from exc
-    except CalibrationUnusable as exc:
+    except (CalibrationUnusable, CorridorNotClear) as exc:
         logger.warning("calibration %d not activated: %s", calibration_id, exc)
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     except CycleBusy as exc:
