@@ -33,6 +33,7 @@ from sqlalchemy.engine import URL, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api.app import create_app
+from towerwatch.api.ratelimit import AuthFailureLimit
 from towerwatch.capture.pair import FrameReader
 from towerwatch.capture.rtsp_reader import Frame, ReaderHealth, RtspReader, StreamState
 from towerwatch.config.models import CameraConfig, TowerConfig
@@ -450,6 +451,9 @@ class Daemon:
             data_dir=cfg.data_dir,
             tower_id=cfg.tower_id,
             max_body_bytes=cfg.api.max_body_bytes,
+            auth_failure_limit=AuthFailureLimit(
+                cfg.api.auth_failures_burst, cfg.api.auth_failures_per_minute
+            ),
         )
         assert self._api_socket is not None
         self.api, self._api_socket = ApiServer(app, self._api_socket), None

@@ -46,6 +46,7 @@ class Route:
     min_role: str
     success: int
     body: str | None = None  # name of a body in BODIES
+    query: str = ""  # appended to the path (e.g. "?force=true")
 
 
 BODIES: dict[str, Any] = {
@@ -68,7 +69,14 @@ ROUTES = [
     Route("GET", "/api/v1/calibrations", "viewer", 200),
     Route("GET", "/api/v1/calibrations/{calibration_id}", "viewer", 200),
     Route("POST", "/api/v1/admin/calibrations", "admin", 201, "survey"),
-    Route("POST", "/api/v1/admin/calibrations/{calibration_id}/activate", "admin", 200),
+    # force: the seeded world has an active clearance alarm in the view
+    Route(
+        "POST",
+        "/api/v1/admin/calibrations/{calibration_id}/activate",
+        "admin",
+        200,
+        query="?force=true",
+    ),
     Route("POST", "/api/v1/admin/cycles", "admin", 200, "cycle"),
 ]
 OPEN_ROUTES = {("GET", "/healthz")}
@@ -136,7 +144,7 @@ def world(template_db: Path, tmp_path: Path, document: dict[str, Any]) -> Iterat
 
 
 def _call(world: World, route: Route, headers: dict[str, str], survey: dict[str, Any]):
-    path = route.path.format(**world.ids)
+    path = route.path.format(**world.ids) + route.query
     body = (
         None if route.body is None else (survey if route.body == "survey" else BODIES[route.body])
     )

@@ -16,8 +16,15 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from towerwatch.api.deps import CHALLENGE, key_from_header
+from towerwatch.api.deps import (
+    CHALLENGE,
+    TOO_MANY_FAILURES,
+    auth_failed,
+    auth_retry_after,
+    key_from_header,
+)
 from towerwatch.api.metrics import build_registry
+from towerwatch.api.ratelimit import AuthFailureLimit, AuthFailureLimiter
 from towerwatch.api.readcache import ReadCache
 from towerwatch.api.routes import admin, alarms, calibrations, cycles, flags, metrics, status
 from towerwatch.api.schemas import Health
@@ -114,9 +121,13 @@ async def validation_error_handler(request: Request, exc: Exception) -> JSONResp
     """
     assert isinstance(exc, RequestValidationError)
     if any(error.get("type") == "json_invalid" for error in exc.errors()):
+        retry = auth_retry_after(request)
+        if retry is not None:
+            return JSONResponse({"detail": TOO_MANY_FAILURES}, status_code=429, headers=retry)
         factory = request.app.state.session_factory
         header = request.headers.get("authorization")
         if await run_in_threadpool(key_from_header, factory, header) is None:
+            auth_failed(request)
             return JSONResponse(
                 {"detail": "missing, unknown or revoked API key"},
                 status_code=401,
@@ -170,12 +181,13 @@ def create_app(
     data_dir: Path | None = None,
     tower_id: str = "",
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    auth_failure_limit: AuthFailureLimit | None = AuthFailureLimit(),  # noqa: B008 (frozen)
 ) -> FastAPI:
     """Build the API app over a session factory; cursor_key signs pagination cursors.
 
     monitor is the running daemon (None: an API over the database only, whose daemon routes
     answer 503); data_dir holds snapshots and reference frames (paths in rows are relative
-    to it).
+    to it). auth_failure_limit bounds failed authentications per client address (None: off).
     """
     if len(cursor_key) < 16:
         raise ValueError("cursor_key must have at least 16 bytes")
@@ -188,6 +200,9 @@ def create_app(
     )
     app.state.session_factory = session_factory
     app.state.read_cache = ReadCache(session_factory)
+    app.state.auth_limiter = (
+        AuthFailureLimiter(auth_failure_limit) if auth_failure_limit is not None else None
+    )
     app.state.cursor_key = cursor_key
     app.state.monitor = monitor
     app.state.data_dir = data_dir

@@ -7,6 +7,7 @@ dependency first, so a caller without a valid key gets 401/403 before anything e
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -23,6 +24,7 @@ from towerwatch.storage.apikeys import authenticate, role_at_least
 from towerwatch.storage.models import ROLES, ApiKey
 
 if TYPE_CHECKING:
+    from towerwatch.api.ratelimit import AuthFailureLimiter
     from towerwatch.api.readcache import ReadCache
 
 _bearer = HTTPBearer(
@@ -94,13 +96,45 @@ def _lookup_key(factory: sessionmaker[Session], token: str) -> ApiKey | None:
         return authenticate(session, token)
 
 
+def client_address(request: Request) -> str:
+    """The caller's address as the server sees it (the proxy's, unless proxy headers are on)."""
+    return request.client.host if request.client is not None else "unknown"
+
+
+def auth_failed(request: Request) -> None:
+    """Count a failed authentication against the caller's address."""
+    limiter: AuthFailureLimiter | None = request.app.state.auth_limiter
+    if limiter is not None:
+        limiter.failed(client_address(request))
+
+
+TOO_MANY_FAILURES = "too many failed authentications from this address; retry later"
+
+
+def auth_retry_after(request: Request) -> dict[str, str] | None:
+    """The Retry-After header when the caller's address has used up its failed attempts."""
+    limiter: AuthFailureLimiter | None = request.app.state.auth_limiter
+    wait_s = None if limiter is None else limiter.retry_after_s(client_address(request))
+    return None if wait_s is None else {"Retry-After": str(max(1, math.ceil(wait_s)))}
+
+
+def _check_auth_budget(request: Request) -> None:
+    """429 with Retry-After when the caller's address has used up its failed attempts."""
+    headers = auth_retry_after(request)
+    if headers is not None:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, TOO_MANY_FAILURES, headers)
+
+
 async def current_key(request: Request, credentials: _Credentials) -> ApiKey:
     """The caller's live API key; 401 if the key is missing, unknown or revoked.
 
-    Served from the app's read cache (1 s) when it can; else checked in a short transaction
-    of its own in a worker thread, so no pooled connection is held across threads.
+    429 first when the caller's address has failed too often (`api.ratelimit`). Served from
+    the app's read cache (1 s) when it can; else checked in a short transaction of its own
+    in a worker thread, so no pooled connection is held across threads.
     """
+    _check_auth_budget(request)
     if credentials is None or credentials.scheme.lower() != "bearer":
+        auth_failed(request)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing API key", _CHALLENGE)
     cache: ReadCache = request.app.state.read_cache
     token = credentials.credentials
@@ -110,6 +144,7 @@ async def current_key(request: Request, credentials: _Credentials) -> ApiKey:
     )
     key = found if isinstance(found, ApiKey) else None
     if key is None:
+        auth_failed(request)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown or revoked API key", _CHALLENGE)
     return key
 

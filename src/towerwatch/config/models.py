@@ -469,6 +469,18 @@ class ApiConfig(_Model):
     max_body_bytes: int = Field(
         default=1_048_576, ge=1024, le=64 * 1_048_576, description="Largest request body."
     )
+    auth_failures_burst: int = Field(
+        default=30,
+        ge=1,
+        le=100_000,
+        description="Failed authentications a client address may make before it gets 429.",
+    )
+    auth_failures_per_minute: float = Field(
+        default=30.0,
+        gt=0.0,
+        le=100_000.0,
+        description="Rate at which a client address earns failed attempts back.",
+    )
     bootstrap_admin_key: Secret | None = Field(
         default=None,
         description="Admin API key stored (hashed) at start if absent (secret: env or file).",
