@@ -6,9 +6,8 @@ route that needs a key, before its key is looked up, until a token has come back
 keys costs time, and a flood of bad keys costs no database work. Keys are 128-bit random
 tokens, so this is about load and log noise, not about making guessing feasible.
 
-Behind a reverse proxy every caller has the proxy's address; run uvicorn with
-`--proxy-headers --forwarded-allow-ips` (or the daemon's equivalent) so the limit applies per
-real client, not to everyone at once.
+Behind a reverse proxy every caller has the proxy's address, so the limit applies to all of
+them at once: limit failed requests at the proxy as well.
 """
 
 from __future__ import annotations
