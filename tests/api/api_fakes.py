@@ -39,8 +39,9 @@ from towerwatch.monitoring.service import (
 from towerwatch.sim.observe import simulate_survey
 from towerwatch.sim.scene import load_scene
 from towerwatch.storage import migrate
+from towerwatch.storage.alarms import ClearanceObservation, upsert_clearance_alarm
 from towerwatch.storage.apikeys import create_api_key, revoke_api_key
-from towerwatch.storage.calibrations import get_active_calibration
+from towerwatch.storage.calibrations import add_calibration, get_active_calibration
 from towerwatch.storage.cycles import (
     CycleRecord,
     MeasurementRecord,
@@ -320,3 +321,34 @@ class FakeMonitor:
 def as_service(monitor: FakeMonitor) -> MonitorService:
     """The fake, typed as the protocol (mypy checks that it conforms)."""
     return monitor
+
+
+def seed_world(
+    factory: sessionmaker[Session], data_dir: Path, view: str, document: dict[str, Any]
+) -> dict[str, Any]:
+    """One cycle with a snapshot file, its active clearance alarm and an inactive calibration
+    of `view`; the ids a route's path needs (alarm_id, cycle_id, calibration_id, view)."""
+    (data_dir / "snapshots").mkdir(parents=True)
+    (data_dir / "snapshots/a.jpg").write_bytes(b"\xff\xd8\xff\xe0 jpeg")
+    cycle_id = add_cycle(factory, view, T0, snapshot_path="snapshots/a.jpg", measurements=1)
+    with factory.begin() as s:
+        alarm = upsert_clearance_alarm(
+            s,
+            ClearanceObservation(
+                view=view,
+                fingerprint=f"{view}:clearance:0:30",
+                severity="warning",
+                clearance_m=5.0,
+                height_m=15.0,
+                position_gcs=(1.0, 60.0, 15.0),
+                seen_at=T0,
+                snapshot_path="snapshots/a.jpg",
+            ),
+        )
+        calibration = add_calibration(s, view, document, "resection", 0.3, "cli", T0)
+        return {
+            "alarm_id": alarm.id,
+            "cycle_id": cycle_id,
+            "calibration_id": calibration.id,
+            "view": view,
+        }

@@ -14,9 +14,7 @@ from typing import Any
 import pytest
 from api_fakes import (
     CURSOR_KEY,
-    T0,
     FakeMonitor,
-    add_cycle,
     auth,
     count_rows,
     database_copy,
@@ -24,13 +22,12 @@ from api_fakes import (
     good_survey,
     migrate_template,
     seed_keys,
+    seed_world,
 )
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api import create_app
-from towerwatch.storage.alarms import ClearanceObservation, upsert_clearance_alarm
-from towerwatch.storage.calibrations import add_calibration
 from towerwatch.storage.models import Audit, Calibration, Cycle
 
 VIEW = "span12"
@@ -111,32 +108,9 @@ class World:
 @pytest.fixture
 def world(template_db: Path, tmp_path: Path, document: dict[str, Any]) -> Iterator[World]:
     data_dir = tmp_path / "data"
-    (data_dir / "snapshots").mkdir(parents=True)
-    (data_dir / "snapshots/a.jpg").write_bytes(b"\xff\xd8\xff\xe0 jpeg")
     with database_copy(template_db, tmp_path) as factory:
         tokens = seed_keys(factory)
-        cycle_id = add_cycle(factory, VIEW, T0, snapshot_path="snapshots/a.jpg", measurements=1)
-        with factory.begin() as s:
-            alarm = upsert_clearance_alarm(
-                s,
-                ClearanceObservation(
-                    view=VIEW,
-                    fingerprint=f"{VIEW}:clearance:0:30",
-                    severity="warning",
-                    clearance_m=5.0,
-                    height_m=15.0,
-                    position_gcs=(1.0, 60.0, 15.0),
-                    seen_at=T0,
-                    snapshot_path="snapshots/a.jpg",
-                ),
-            )
-            calibration = add_calibration(s, VIEW, document, "resection", 0.3, "cli", T0)
-            ids = {
-                "alarm_id": alarm.id,
-                "cycle_id": cycle_id,
-                "calibration_id": calibration.id,
-                "view": VIEW,
-            }
+        ids = seed_world(factory, data_dir, VIEW, document)
         monitor = FakeMonitor(factory, views=(VIEW,))
         app = create_app(factory, cursor_key=CURSOR_KEY, monitor=monitor, data_dir=data_dir)
         with TestClient(app) as client:

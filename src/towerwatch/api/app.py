@@ -27,7 +27,7 @@ from towerwatch.api.metrics import build_registry
 from towerwatch.api.ratelimit import AuthFailureLimit, AuthFailureLimiter
 from towerwatch.api.readcache import ReadCache
 from towerwatch.api.routes import admin, alarms, calibrations, cycles, flags, metrics, status
-from towerwatch.api.schemas import Health
+from towerwatch.api.schemas import AUTH_RESPONSES, Health
 from towerwatch.monitoring.service import MonitorService
 from towerwatch.storage.models import utcnow
 
@@ -219,6 +219,6 @@ def create_app(
         return Health()
 
     for module in (alarms, status, cycles, flags, calibrations, admin):
-        app.include_router(module.router, prefix=API_PREFIX)
-    app.include_router(metrics.router)
+        app.include_router(module.router, prefix=API_PREFIX, responses=AUTH_RESPONSES)
+    app.include_router(metrics.router, responses=AUTH_RESPONSES)
     return app

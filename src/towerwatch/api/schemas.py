@@ -56,7 +56,8 @@ class Alarm(_Out):
     clearance_m: float | None = Field(description="worst (minimum) clearance seen, metres")
     min_clearance_m: float | None
     height_m: float | None
-    position_gcs: tuple[float, float, float] | None = Field(
+    # A list of 3, not a tuple: an optional tuple's prefixItems inside anyOf trips schema tools
+    position_gcs: Annotated[list[float], Field(min_length=3, max_length=3)] | None = Field(
         description="worst-case point [x, y, z] in GCS metres"
     )
     conductor: str | None
@@ -167,6 +168,21 @@ class Health(_Out):
     """Liveness answer of /healthz."""
 
     status: Literal["ok"] = "ok"
+
+
+class Problem(_Out):
+    """An error answer: what went wrong, in one line."""
+
+    detail: str
+
+
+# What every route behind an API key may answer besides its own codes.
+AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": Problem, "description": "missing, unknown or revoked API key"},
+    403: {"model": Problem, "description": "the key's role is too low for this route"},
+    413: {"model": Problem, "description": "the request body is larger than allowed"},
+    429: {"model": Problem, "description": "too many failed authentications from this address"},
+}
 
 
 # -- cycles -------------------------------------------------------------------------------
