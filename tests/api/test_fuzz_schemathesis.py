@@ -2,7 +2,7 @@
 every answer (status code, content type, headers, body) conforms to the schema.
 
 The app runs over a seeded database (an alarm with a snapshot, a cycle, a calibration) and a
-FakeMonitor daemon, in-process over ASGI. TOWERWATCH_FUZZ_EXAMPLES sets the examples per
+FakeMonitor daemon, in-process over ASGI. TW_TEST_FUZZ_EXAMPLES sets the examples per
 operation (default 50; each example is sent once per role). The long run and its figures are
 in docs/reliability.md.
 """
@@ -35,7 +35,7 @@ from towerwatch.api import create_app
 from towerwatch.storage.engine import make_engine, make_session_factory
 
 VIEW = "span12"
-EXAMPLES = int(os.environ.get("TOWERWATCH_FUZZ_EXAMPLES", "50"))
+EXAMPLES = int(os.environ.get("TW_TEST_FUZZ_EXAMPLES", "50"))
 ROLES = ("viewer", "operator", "admin")
 # Cross-field rules the schema cannot express (since <= until, exactly one of a flag's point
 # and box, a survey that calibrates) rightly answer 422 to schema-valid input.
@@ -112,10 +112,10 @@ def test_every_role_gets_schema_conformant_answers_and_no_5xx(
 def test_the_fuzzer_reached_the_routes(fuzz_world: FuzzWorld) -> None:
     """The fuzz run above sent requests and got successes as well as refusals.
 
-    TOWERWATCH_FUZZ_REPORT names a JSON file that receives the status-code counts.
+    TW_TEST_FUZZ_REPORT names a JSON file that receives the status-code counts.
     """
     calls = fuzz_world.calls
-    report = os.environ.get("TOWERWATCH_FUZZ_REPORT")
+    report = os.environ.get("TW_TEST_FUZZ_REPORT")
     if report:
         Path(report).write_text(json.dumps({"examples_per_operation": EXAMPLES, "calls": calls}))
     assert sum(calls.values()) >= 100, calls

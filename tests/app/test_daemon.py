@@ -22,6 +22,8 @@ from pathlib import Path
 
 import pytest
 import requests
+from sqlalchemy import select
+
 from daemon_helpers import (
     DaemonProcess,
     NotifyListener,
@@ -30,8 +32,6 @@ from daemon_helpers import (
     free_port,
     write_config,
 )
-from sqlalchemy import select
-
 from net_support import free_base_port
 from towerwatch.app import (
     CURSOR_KEY_BYTES,
