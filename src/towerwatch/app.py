@@ -51,9 +51,13 @@ from towerwatch.storage.apikeys import token_digest
 from towerwatch.storage.audit import record_audit
 from towerwatch.storage.cycles import mark_interrupted
 from towerwatch.storage.engine import make_engine, make_session_factory
+from towerwatch.storage.forward import StoreAndForward
 from towerwatch.storage.models import ApiKey, utcnow
+from towerwatch.storage.spool import Spool
 
 logger = logging.getLogger(__name__)
+
+SPOOL_DIR = "spool"  # under data_dir: cycle reports queued while the database is away
 
 SIDES = ("left", "right")
 CURSOR_KEY_FILE = "cursor.key"
@@ -373,6 +377,7 @@ class Daemon:
         self.cameras: dict[str, PTZCamera] = {}
         self.readers: dict[str, RtspReader | DeferredReader] = {}
         self.monitor: Monitor | None = None
+        self.store: StoreAndForward | None = None
         self.scheduler: BackgroundScheduler | None = None
         self.api: ApiServer | None = None
         self._watchdog: threading.Thread | None = None
@@ -411,6 +416,20 @@ class Daemon:
         migrate.upgrade(url)
         self.engine = make_engine(url)
         self.session_factory = make_session_factory(self.engine)
+        spool = Spool(
+            Path(cfg.data_dir) / SPOOL_DIR,
+            max_records=cfg.storage.spool_max_records,
+            max_bytes=round(cfg.storage.spool_max_mb * 1024 * 1024),
+        )
+        self.store = StoreAndForward(self.session_factory, spool)
+        # Queued reports first: a report may finish a row the last run left "running".
+        drained = self.store.drain()
+        if drained.remaining:  # the drain job retries; a late report still finishes its row
+            logger.warning(
+                "%d queued cycle report(s) not written yet: %s",
+                drained.remaining,
+                drained.stopped_by,
+            )
         with self.session_factory.begin() as session:
             interrupted = mark_interrupted(session, utcnow())
         if interrupted:
@@ -433,13 +452,17 @@ class Daemon:
             readers,
             detector_factories=(BaselineDetector,),
             shutdown=self.shutdown,
+            store=self.store,
         )
         pending = self.monitor.load_calibration_files()
         if pending:
             self.notifier.status("importing calibration files")
             self.monitor.import_pending_calibrations()
         self.scheduler = build_scheduler(
-            cfg, self.monitor, retention_job(cfg, self.session_factory)
+            cfg,
+            self.monitor,
+            retention_job(cfg, self.session_factory),
+            drain_job=self.monitor.drain_spool,
         )
         scheduler = self.scheduler
         self.monitor.set_next_runs(lambda: next_runs(scheduler))

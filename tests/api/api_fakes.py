@@ -244,6 +244,7 @@ class FakeMonitor:
         )
         self.cycle_outcome = "clear"
         self.cycles_run: list[int] = []
+        self.extra: dict[str, Any] = {}  # MonitorStatus.extra (e.g. store_and_forward)
         # (view, id of the view's active calibration as the daemon could read it then)
         self.changed: list[tuple[str, int | None]] = []
         self._lock = threading.Lock()
@@ -278,7 +279,7 @@ class FakeMonitor:
             )
             for view in self.views
         )
-        return MonitorStatus(self.tower_id, self.started_at, self.cameras, views)
+        return MonitorStatus(self.tower_id, self.started_at, self.cameras, views, dict(self.extra))
 
     def flag(self, view: str, candidate: Candidate) -> None:
         """Queue a candidate (FlagQueueFull past max_pending)."""

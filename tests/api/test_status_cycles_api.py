@@ -102,7 +102,7 @@ def test_status_joins_the_daemon_and_the_database(
     assert body["tower_id"] == "T-042"  # the daemon's
     assert body["monitor"] is True
     assert body["started_at"] == "2025-05-31T12:00:00Z"
-    assert body["database"] == {"ok": True}
+    assert body["database"] == {"ok": True, "detail": None}
     assert [camera["name"] for camera in body["cameras"]] == ["left", "right"]
     assert [camera["online"] for camera in body["cameras"]] == [True, False]
     views = {view["name"]: view for view in body["views"]}

@@ -8,6 +8,7 @@ its own cycles wrote, and leaves no clearance alarm open behind it.
 
 from __future__ import annotations
 
+import sqlite3
 import threading
 from collections.abc import Iterator
 from dataclasses import replace
@@ -47,7 +48,10 @@ from towerwatch.sim.optics import camera_at
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import Obstacle
 from towerwatch.storage import calibrations as calibration_store
+from towerwatch.storage.engine import make_engine, make_session_factory
+from towerwatch.storage.forward import StoreAndForward
 from towerwatch.storage.models import Alarm, Cycle, Measurement
+from towerwatch.storage.spool import Spool
 
 STAGES = ("ptz", "capture", "registration", "detection", "measurement", "rules", "storage")
 
@@ -434,6 +438,43 @@ def test_a_failure_while_persisting_writes_nothing_but_the_interrupted_row(
     assert row is not None and row.state == "interrupted" and row.outcome == "interrupted"
     assert "went away" in (row.fault or "")
     assert _measurements(rig, row.id) == [] and _count(rig, Alarm) == alarms_before
+
+
+def test_with_the_database_locked_the_results_wait_on_disk_and_arrive_once_it_is_back(
+    rig: Rig, active: ActiveCalibration, tmp_path: Path
+) -> None:
+    if not rig.database_url.startswith("sqlite:///"):
+        pytest.skip("locks the SQLite file")
+    engine = make_engine(rig.database_url, connect_args={"timeout": 0.2})
+    factory = make_session_factory(engine)
+    ctx = rig.context(detectors=[_tree_alarm()])
+    ctx.session_factory = factory
+    ctx.store = StoreAndForward(factory, Spool(tmp_path / "spool"))
+    cycles_before, alarms_before = _count(rig, Cycle), _count(rig, Alarm)
+    lock = sqlite3.connect(rig.database_url.removeprefix("sqlite:///"), timeout=1)
+    lock.execute("BEGIN EXCLUSIVE")  # another process holds the file past the busy timeout
+    try:
+        out = run_cycle(ctx, active)
+        assert out.queued and out.cycle_id is None and out.outcome == "alarm"
+        assert out.snapshot_path is not None and (rig.data_dir / out.snapshot_path).exists()
+        assert ctx.store.stats().records == 1  # type: ignore[union-attr]
+        assert ctx.store.drain().remaining == 1  # still locked: kept
+    finally:
+        lock.rollback()
+        lock.close()
+    try:
+        assert ctx.store.drain().remaining == 0
+        assert _count(rig, Cycle) == cycles_before + 1
+        with factory() as s:
+            row = s.scalars(select(Cycle).order_by(Cycle.id.desc())).first()
+            assert row is not None and row.state == "done" and row.outcome == "alarm"
+            assert row.snapshot_path == out.snapshot_path and row.report_uid
+        (alarm,) = _alarms(rig, kind="clearance", active=True)
+        assert _count(rig, Alarm) == alarms_before + 1
+        assert _measurements(rig, row.id)[0].alarm_id == alarm.id
+    finally:
+        engine.dispose()
+    _clear_all(rig, active)
 
 
 # ---------------------------------------------------------------- the crane (baseline detector)

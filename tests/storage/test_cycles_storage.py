@@ -335,7 +335,7 @@ def _columns(url: str, table: str) -> set[str]:
         eng.dispose()
 
 
-def test_migration_0002_round_trip_keeps_data(
+def test_migrations_0001_to_head_and_back_keep_data(
     fresh_database: Callable[[], AbstractContextManager[str]],
 ) -> None:
     new_cycle_columns = {"trigger", "snapshot_path", "detections"}
@@ -360,8 +360,8 @@ def test_migration_0002_round_trip_keeps_data(
         finally:
             eng.dispose()
 
-        migrate.upgrade(url, "0002")
-        assert new_cycle_columns <= _columns(url, "cycles")
+        migrate.upgrade(url)  # 0002, then 0003 (report_uid)
+        assert new_cycle_columns | {"report_uid"} <= _columns(url, "cycles")
         assert "source" in _columns(url, "measurements")
         eng = make_engine(url)
         try:
@@ -375,7 +375,7 @@ def test_migration_0002_round_trip_keeps_data(
 
         migrate.downgrade(url, "0001")
         assert migrate.current_revision(url) == "0001"
-        assert not new_cycle_columns & _columns(url, "cycles")
+        assert not (new_cycle_columns | {"report_uid"}) & _columns(url, "cycles")
         assert "source" not in _columns(url, "measurements")
         eng = make_engine(url)
         try:
@@ -392,4 +392,4 @@ def test_migration_0002_round_trip_keeps_data(
         finally:
             eng.dispose()
         migrate.upgrade(url)
-        assert migrate.current_revision(url) == migrate.head_revision() == "0002"
+        assert migrate.current_revision(url) == migrate.head_revision()

@@ -12,12 +12,14 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from sqlalchemy.exc import InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from towerwatch.api.deps import (
     CHALLENGE,
+    DATABASE_AWAY,
     TOO_MANY_FAILURES,
     auth_failed,
     auth_retry_after,
@@ -25,7 +27,7 @@ from towerwatch.api.deps import (
 )
 from towerwatch.api.metrics import build_registry
 from towerwatch.api.ratelimit import AuthFailureLimit, AuthFailureLimiter
-from towerwatch.api.readcache import ReadCache
+from towerwatch.api.readcache import KeyMemory, ReadCache
 from towerwatch.api.routes import admin, alarms, calibrations, cycles, flags, metrics, status
 from towerwatch.api.schemas import AUTH_RESPONSES, Health
 from towerwatch.monitoring.service import MonitorService
@@ -109,6 +111,18 @@ def _echoable(value: Any) -> Any:
     if isinstance(value, str):
         return value[:MAX_ECHOED_INPUT_CHARS]
     return None
+
+
+async def database_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """503 with Retry-After while the database cannot be reached (not a 500: nothing is
+    wrong with the request, and cycle results wait in the spool meanwhile)."""
+    logger.warning(
+        "%s %s: database unavailable: %s",
+        request.method,
+        request.url.path,
+        str(exc).splitlines()[0][:200],
+    )
+    return JSONResponse({"detail": DATABASE_AWAY}, status_code=503, headers={"Retry-After": "30"})
 
 
 async def validation_error_handler(request: Request, exc: Exception) -> JSONResponse:
@@ -200,6 +214,7 @@ def create_app(
     )
     app.state.session_factory = session_factory
     app.state.read_cache = ReadCache(session_factory)
+    app.state.key_memory = KeyMemory()
     app.state.auth_limiter = (
         AuthFailureLimiter(auth_failure_limit) if auth_failure_limit is not None else None
     )
@@ -212,6 +227,8 @@ def create_app(
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
     app.add_exception_handler(StarletteHTTPException, http_error_handler)
+    app.add_exception_handler(OperationalError, database_error_handler)
+    app.add_exception_handler(InterfaceError, database_error_handler)
 
     @app.get("/healthz", tags=["health"])
     def healthz() -> Health:

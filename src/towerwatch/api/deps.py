@@ -21,11 +21,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.monitoring.service import MonitorService
 from towerwatch.storage.apikeys import authenticate, role_at_least
+from towerwatch.storage.forward import database_unavailable
 from towerwatch.storage.models import ROLES, ApiKey
 
 if TYPE_CHECKING:
     from towerwatch.api.ratelimit import AuthFailureLimiter
-    from towerwatch.api.readcache import ReadCache
+    from towerwatch.api.readcache import KeyMemory, ReadCache
 
 _bearer = HTTPBearer(
     auto_error=False, scheme_name="ApiKey", description="`Authorization: Bearer <api key>`"
@@ -108,6 +109,7 @@ def auth_failed(request: Request) -> None:
         limiter.failed(client_address(request))
 
 
+DATABASE_AWAY = "database unavailable; retry later"
 TOO_MANY_FAILURES = "too many failed authentications from this address; retry later"
 
 
@@ -139,10 +141,22 @@ async def current_key(request: Request, credentials: _Credentials) -> ApiKey:
     cache: ReadCache = request.app.state.read_cache
     token = credentials.credentials
     factory = request.app.state.session_factory
-    found = await cache.fetch(
-        ("key", token), lambda: run_in_threadpool(_lookup_key, factory, token)
-    )
+    memory: KeyMemory = request.app.state.key_memory
+    try:
+        found = await cache.fetch(
+            ("key", token), lambda: run_in_threadpool(_lookup_key, factory, token)
+        )
+    except Exception as exc:
+        if not database_unavailable(exc):
+            raise
+        found = memory.recall(token)  # a key confirmed lately still opens /status
+        if found is None:
+            raise HTTPException(
+                status.HTTP_503_SERVICE_UNAVAILABLE, DATABASE_AWAY, {"Retry-After": "30"}
+            ) from None
     key = found if isinstance(found, ApiKey) else None
+    if key is not None:
+        memory.remember(token, key)
     if key is None:
         auth_failed(request)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown or revoked API key", _CHALLENGE)

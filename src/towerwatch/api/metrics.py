@@ -11,7 +11,7 @@ import logging
 from collections.abc import Iterator
 
 from prometheus_client import CollectorRegistry, ProcessCollector
-from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 from sqlalchemy import func, select
 from sqlalchemy.exc import SQLAlchemyError
@@ -118,6 +118,25 @@ class TowerCollector(Collector):
             pending.add_metric([view.name], float(view.pending_flags))
         yield running
         yield pending
+        spool = status.extra.get("store_and_forward")
+        if spool:
+            queued = GaugeMetricFamily(
+                "towerwatch_spool_reports", "Cycle reports queued on disk for the database."
+            )
+            queued.add_metric([], float(spool["queued"]))
+            yield queued
+            age = GaugeMetricFamily(
+                "towerwatch_spool_oldest_age_seconds",
+                "Age of the oldest queued cycle report (0 when none).",
+            )
+            age.add_metric([], float(spool["oldest_age_s"] or 0.0))
+            yield age
+            dropped = CounterMetricFamily(
+                "towerwatch_spool_dropped_reports",
+                "Non-alarm cycle reports dropped from a full spool.",
+            )
+            dropped.add_metric([], float(spool["dropped"]))
+            yield dropped
 
 
 def build_registry(

@@ -107,3 +107,47 @@ def _only_last_used(key: ApiKey) -> bool:
     state = inspect(key)
     changed = {a.key for a in state.attrs if a.history.has_changes()}
     return changed <= {"last_used"}
+
+
+class KeyMemory:
+    """Keys verified lately, to keep answering while the database is away (stale-if-error).
+
+    Only a key the database confirmed within `max_age_s` is honoured, and only when the
+    database cannot be asked: no key can be revoked meanwhile, since revoking needs it.
+
+    >>> now = [0.0]
+    >>> mem = KeyMemory(max_age_s=60.0, clock=lambda: now[0])
+    >>> mem.remember("token", "key-row"); mem.recall("token")
+    'key-row'
+    >>> now[0] = 61.0
+    >>> mem.recall("token") is None
+    True
+    """
+
+    def __init__(
+        self,
+        max_age_s: float = 900.0,
+        max_keys: int = MAX_ENTRIES,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.max_age_s = max_age_s
+        self._max = max_keys
+        self._clock = clock
+        self._seen: dict[str, tuple[float, Any]] = {}
+        self._lock = threading.Lock()
+
+    def remember(self, token: str, key: Any) -> None:
+        """Note that the database confirmed `key` for `token` now."""
+        with self._lock:
+            self._seen.pop(token, None)
+            self._seen[token] = (self._clock(), key)
+            while len(self._seen) > self._max:
+                self._seen.pop(next(iter(self._seen)))
+
+    def recall(self, token: str) -> Any:
+        """The key confirmed for `token` within max_age_s, else None."""
+        with self._lock:
+            seen = self._seen.get(token)
+        if seen is None or self._clock() - seen[0] > self.max_age_s:
+            return None
+        return seen[1]

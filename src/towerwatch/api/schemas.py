@@ -182,6 +182,7 @@ AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
     403: {"model": Problem, "description": "the key's role is too low for this route"},
     413: {"model": Problem, "description": "the request body is larger than allowed"},
     429: {"model": Problem, "description": "too many failed authentications from this address"},
+    503: {"model": Problem, "description": "the database (or the daemon) is unavailable"},
 }
 
 
@@ -373,6 +374,17 @@ class DatabaseStatus(_Out):
     """Whether the database answered."""
 
     ok: bool
+    detail: str | None = None  # why not, when it did not
+
+
+class StoreAndForwardStatus(_Out):
+    """Cycle reports waiting on disk for the database (storage.forward)."""
+
+    queued: int
+    bytes: int
+    oldest_age_s: float | None
+    dropped: int = Field(description="non-alarm reports dropped from a full spool (since start)")
+    rejected: int = Field(description="unreadable or unappliable reports moved to rejected/")
 
 
 class Status(_Out):
@@ -384,6 +396,7 @@ class Status(_Out):
     cameras: list[CameraStatus]
     views: list[ViewStatus]
     database: DatabaseStatus
+    store_and_forward: StoreAndForwardStatus | None = None
 
 
 # -- flags --------------------------------------------------------------------------------

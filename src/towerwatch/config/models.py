@@ -435,6 +435,18 @@ class StorageConfig(_Model):
     snapshot_retention_days: int = Field(
         default=30, ge=1, le=3650, description="Snapshots older than this are deleted."
     )
+    spool_max_records: int = Field(
+        default=10_000,
+        ge=1,
+        le=10_000_000,
+        description="Cycle reports kept on disk while the database is away (alarms never drop).",
+    )
+    spool_max_mb: float = Field(
+        default=200.0, gt=0.0, le=100_000.0, description="Disk the spool may take, megabytes."
+    )
+    spool_drain_interval_s: float = Field(
+        default=15.0, ge=1.0, le=3600.0, description="How often queued reports are retried."
+    )
     busy_timeout_s: float = Field(
         default=5.0, gt=0.0, le=120.0, description="SQLite busy timeout / lock wait."
     )

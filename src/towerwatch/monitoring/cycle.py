@@ -34,6 +34,7 @@ import logging
 import math
 import threading
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -85,6 +86,13 @@ from towerwatch.monitoring.snapshot import SnapshotError, annotate_fig17, write_
 from towerwatch.storage import alarms as alarm_store
 from towerwatch.storage import calibrations as calibration_store
 from towerwatch.storage import cycles as cycle_store
+from towerwatch.storage.forward import (
+    CycleReport,
+    DeviceAlarmRecord,
+    ObservedAlarm,
+    StoreAndForward,
+    database_unavailable,
+)
 from towerwatch.vision.epipolar import MatchParams
 from towerwatch.vision.registration import RegistrationParams
 
@@ -227,6 +235,22 @@ class ViewContext:
     session_factory: sessionmaker[Session]
     data_dir: Path
     params: CycleParams = field(default_factory=CycleParams)
+    # Where results go: the database, or a spool while it is away (None: the database only).
+    store: StoreAndForward | None = None
+    # The view's open clearance alarms as last read; rules use it while the database is away.
+    known_alarms: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+    @property
+    def writer(self) -> StoreAndForward:
+        """The store-and-forward writer (without a spool when none is configured)."""
+        if self.store is None:
+            self.store = StoreAndForward(self.session_factory, None)
+        return self.store
+
+    @property
+    def forwards(self) -> bool:
+        """Whether results are queued on disk while the database is away."""
+        return self.store is not None and self.store.spool is not None
 
 
 @dataclass(frozen=True)
@@ -234,7 +258,7 @@ class CycleOutcome:
     """What one cycle did; `alarms_raised` are the alarms (clearance and device) it
     opened or refreshed."""
 
-    cycle_id: int
+    cycle_id: int | None  # None: queued on disk before its row could be written
     view: str
     outcome: str  # storage.cycles.CYCLE_OUTCOMES
     fault: str | None
@@ -247,6 +271,7 @@ class CycleOutcome:
     detector_errors: dict[str, str] = field(default_factory=dict)
     snapshot_path: str | None = None
     resolved_alarms: tuple[int, ...] = ()
+    queued: bool = False  # the database was away: the results wait in the spool
 
 
 class _Interrupted(Exception):
@@ -288,6 +313,9 @@ class _Run:
         self.result: CycleResult | None = None
         self.snapshot_path: str | None = None
         self.stage_now = "start"
+        self.uid = str(uuid.uuid4())  # the cycle report's (and an unnumbered snapshot's) name
+        self.started = _now()
+        self.trigger = "schedule"
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -433,8 +461,7 @@ class _Run:
     def rules(self) -> None:
         """The alarm decisions (device decisions only when faulted)."""
         if not self.faults:
-            with self.ctx.session_factory() as session:
-                self.known = alarm_store.open_clearance_positions(session, self.name)
+            self.known = self._open_alarms()
         self.result = evaluate_cycle(
             self.name,
             [m.obj for m in self.measured],
@@ -444,7 +471,20 @@ class _Run:
             params=self.params.rules,
         )
 
-    def snapshot(self, result: CycleResult, cycle_id: int) -> None:
+    def _open_alarms(self) -> dict[str, tuple[float, float]]:
+        """The view's open clearance alarms; the last known ones while the database is away."""
+        try:
+            with self.ctx.session_factory() as session:
+                known = alarm_store.open_clearance_positions(session, self.name)
+        except Exception as exc:
+            if not (self.ctx.forwards and database_unavailable(exc)):
+                raise
+            logger.warning("view %s: database away, rules use the last known alarms", self.name)
+            return dict(self.ctx.known_alarms)
+        self.ctx.known_alarms = dict(known)
+        return known
+
+    def snapshot(self, result: CycleResult, cycle_id: int | None) -> None:
         """The Fig. 17 snapshot of the alarming decisions; a write failure is only logged."""
         if self.pair is None or self.calibration is None:
             return
@@ -459,13 +499,17 @@ class _Run:
                 at=at,
             )
             self.snapshot_path = write_snapshot(
-                self.ctx.data_dir, self.name, cycle_id, image, at=at
+                self.ctx.data_dir,
+                self.name,
+                cycle_id if cycle_id is not None else self.uid,
+                image,
+                at=at,
             )
         except (OSError, SnapshotError) as exc:
             logger.error(
-                "view %s: snapshot of cycle %d not written, alarm kept without it: %s",
+                "view %s: snapshot of cycle %s not written, alarm kept without it: %s",
                 self.name,
-                cycle_id,
+                cycle_id if cycle_id is not None else self.uid,
                 exc,
             )
 
@@ -488,7 +532,7 @@ class _Run:
         with self.stage("measurement"):
             self.measure(self.pair, self.calibration)
 
-    def execute(self, cycle_id: int) -> CycleResult:
+    def execute(self, cycle_id: int | None) -> CycleResult:
         """Stages 2-9; the rules' result (device decisions only when faulted)."""
         if self.active is not None:
             self.acquire(self.active)
@@ -531,43 +575,77 @@ class _Run:
             self.ctx.conductors,
         )
 
-    def persist(self, cycle_id: int, result: CycleResult) -> CycleOutcome:
-        """Measurements, alarms, clear-cycle counts and the cycle row in one transaction."""
-        self.stage_now = "storage"
-        t0 = time.perf_counter()
+    def report(
+        self, cycle_id: int | None, result: CycleResult | None, outcome: str, fault: str | None
+    ) -> CycleReport:
+        """Everything the cycle writes at its end (alarms only when `result` is given)."""
         now = _now()
         seen_at = self.pair.left.t_utc if self.pair is not None else now
+        base = CycleReport(
+            view=self.name,
+            started=self.started,
+            trigger=self.trigger,
+            calibration_id=self.active.id if self.active is not None else None,
+            cycle_id=cycle_id,
+            record=self.record(outcome, fault, now),
+            at=now,
+            uid=self.uid,
+        )
+        if result is None:
+            return base
+        index: dict[tuple[float, float, float], int] = {}
+        for k, m in enumerate(self.measured):
+            index.setdefault(m.obj.X_gcs, k)
+        alarms = tuple(
+            ObservedAlarm(d.to_observation(seen_at, self.snapshot_path), index.get(d.position_gcs))
+            for d in result.alarming
+        )
+        return replace(
+            base,
+            measurements=tuple(measurement_record(m, seen_at) for m in self.measured),
+            alarms=alarms,
+            clear_evaluated=result.clearance_evaluated,
+            fingerprints_seen=tuple(
+                sorted(result.fingerprints_seen | self.held()) if result.clearance_evaluated else ()
+            ),
+            resolve_after_n=self.params.resolve_after_n,
+            device_alarms=tuple(
+                DeviceAlarmRecord(dd.code, dd.severity, dd.message) for dd in result.device
+            ),
+            resolved_device_codes=tuple(sorted(resolved_device_codes(self.faults))),
+        )
+
+    def persist(self, cycle_id: int | None, result: CycleResult) -> CycleOutcome:
+        """Measurements, alarms, clear-cycle counts and the cycle row in one transaction
+        (queued on disk while the database is away)."""
+        self.stage_now = "storage"
+        t0 = time.perf_counter()
         outcome, fault_text = self.outcome(result)
-        raised: list[int] = []
-        resolved: list[int] = []
-        with self.ctx.session_factory() as session:
-            ids: dict[tuple[float, float, float], int] = {}
-            for m in self.measured:
-                row = cycle_store.add_measurement(session, cycle_id, measurement_record(m, seen_at))
-                ids.setdefault(m.obj.X_gcs, row.id)
-            for d in result.alarming:
-                obs = d.to_observation(seen_at, self.snapshot_path, ids.get(d.position_gcs))
-                raised.append(alarm_store.upsert_clearance_alarm(session, obs).id)
-            if result.clearance_evaluated:
-                seen = result.fingerprints_seen | self.held()
-                back = alarm_store.record_clear_cycle(
-                    session, self.name, seen, self.params.resolve_after_n, at=now
-                )
-                resolved += [a.id for a in back]
-            for dd in result.device:
-                alarm = alarm_store.upsert_device_alarm(
-                    session, self.name, dd.code, dd.severity, dd.message, now
-                )
-                raised.append(alarm.id)
-            for code in sorted(resolved_device_codes(self.faults)):
-                back_dev = alarm_store.resolve_device_alarm(session, self.name, code, now)
-                if back_dev is not None:
-                    resolved.append(back_dev.id)
-            self.timings["storage"] = time.perf_counter() - t0
-            cycle_store.finish_cycle(session, cycle_id, self.record(outcome, fault_text, now))
-            session.commit()
+        report = self.report(cycle_id, result, outcome, fault_text)
+        # The row's own "storage" figure stops before the row is written.
+        report = replace(
+            report,
+            record=replace(
+                report.record,
+                stage_timings_s={**self.timings, "storage": time.perf_counter() - t0},
+            ),
+        )
+        written = self.ctx.writer.write(report)
         self.timings["storage"] = time.perf_counter() - t0
-        return self.to_outcome(cycle_id, outcome, fault_text, raised, resolved)
+        if written.applied is None:
+            return self.to_outcome(cycle_id, outcome, fault_text, queued=True)
+        applied = written.applied
+        if result.alarming:
+            self.ctx.known_alarms.update(
+                {a.observation.fingerprint: a.observation.position_gcs[:2] for a in report.alarms}
+            )
+        return self.to_outcome(
+            applied.cycle_id,
+            outcome,
+            fault_text,
+            applied.alarms_raised,
+            applied.alarms_resolved,
+        )
 
     def record(self, outcome: str, fault: str | None, now: datetime) -> cycle_store.CycleRecord:
         """The cycle row's final values."""
@@ -588,11 +666,13 @@ class _Run:
 
     def to_outcome(
         self,
-        cycle_id: int,
+        cycle_id: int | None,
         outcome: str,
         fault: str | None,
         raised: Sequence[int] = (),
         resolved: Sequence[int] = (),
+        *,
+        queued: bool = False,
     ) -> CycleOutcome:
         """The caller's summary."""
         return CycleOutcome(
@@ -609,15 +689,15 @@ class _Run:
             detector_errors=dict(self.detector_errors),
             snapshot_path=self.snapshot_path,
             resolved_alarms=tuple(resolved),
+            queued=queued,
         )
 
-    def finish_interrupted(self, cycle_id: int, why: str) -> CycleOutcome:
+    def finish_interrupted(self, cycle_id: int | None, why: str) -> CycleOutcome:
         """Finish the row as interrupted, writing no alarm."""
-        now = _now()
-        with self.ctx.session_factory() as session:
-            cycle_store.finish_cycle(session, cycle_id, self.record("interrupted", why, now))
-            session.commit()
-        return self.to_outcome(cycle_id, "interrupted", why)
+        written = self.ctx.writer.write(self.report(cycle_id, None, "interrupted", why))
+        if written.applied is None:
+            return self.to_outcome(cycle_id, "interrupted", why, queued=True)
+        return self.to_outcome(written.applied.cycle_id, "interrupted", why)
 
 
 def run_cycle(
@@ -634,12 +714,8 @@ def run_cycle(
     no_active_calibration fault when `active` is None.
     """
     run = _Run(ctx, active, shutdown)
-    with ctx.session_factory() as session:
-        row = cycle_store.start_cycle(
-            session, run.name, active.id if active else None, _now(), trigger
-        )
-        session.commit()
-        cycle_id = row.id
+    run.trigger = trigger
+    cycle_id = _open_cycle_row(run)
     if active is None:
         detail = calibration_problem or "no active calibration: calibrate the view"
         run.fault("no_active_calibration", detail)
@@ -647,7 +723,7 @@ def run_cycle(
         try:
             result = run.execute(cycle_id)
         except _Interrupted as stop:
-            logger.info("view %s: cycle %d interrupted before %s", run.name, cycle_id, stop)
+            logger.info("view %s: cycle %s interrupted before %s", run.name, cycle_id, stop)
             return run.finish_interrupted(cycle_id, f"shutdown requested (before {stop})")
         return run.persist(cycle_id, result)
     except BaseException as exc:
@@ -655,13 +731,38 @@ def run_cycle(
         raise
 
 
-def _finish_after_error(run: _Run, cycle_id: int, exc: BaseException) -> None:
+def _open_cycle_row(run: _Run) -> int | None:
+    """The cycle's "running" row (crash evidence); None while the database is away and a
+    spool takes the results."""
+    try:
+        with run.ctx.session_factory() as session:
+            row = cycle_store.start_cycle(
+                session,
+                run.name,
+                run.active.id if run.active else None,
+                run.started,
+                run.trigger,
+            )
+            session.commit()
+            return row.id
+    except Exception as exc:
+        if not (run.ctx.forwards and database_unavailable(exc)):
+            raise
+        logger.warning(
+            "view %s: database away at cycle start (%s); results will be queued",
+            run.name,
+            str(exc).splitlines()[0][:200],
+        )
+        return None
+
+
+def _finish_after_error(run: _Run, cycle_id: int | None, exc: BaseException) -> None:
     """Best effort: a cycle that failed is finished "interrupted" with the reason."""
     why = f"cycle failed during {run.stage_now}: {type(exc).__name__}: {exc}"[:_MAX_FAULT_TEXT]
-    logger.error("view %s: cycle %d %s", run.name, cycle_id, why)
+    logger.error("view %s: cycle %s %s", run.name, cycle_id, why)
     try:
         run.finish_interrupted(cycle_id, why)
     except (SQLAlchemyError, ValueError) as db_exc:  # database down, or row already finished
         logger.error(
-            "view %s: cycle %d not finished as interrupted: %s", run.name, cycle_id, db_exc
+            "view %s: cycle %s not finished as interrupted: %s", run.name, cycle_id, db_exc
         )

@@ -60,6 +60,7 @@ from towerwatch.monitoring.service import (
     CameraHealth,
     CaptureFailed,
     CycleBusy,
+    MonitorError,
     MonitorStatus,
     ReferenceCapture,
     UnknownView,
@@ -67,6 +68,7 @@ from towerwatch.monitoring.service import (
 )
 from towerwatch.storage import alarms as alarm_store
 from towerwatch.storage import calibrations as calibration_store
+from towerwatch.storage.forward import StoreAndForward
 from towerwatch.storage.models import Calibration
 
 logger = logging.getLogger(__name__)
@@ -150,6 +152,7 @@ class Monitor:
         shutdown: threading.Event | None = None,
         params: CycleParams | None = None,
         grab_timeout_s: float = GRAB_TIMEOUT_S,
+        store: StoreAndForward | None = None,
     ) -> None:
         for what, given in (("cameras", cameras), ("readers", readers)):
             if set(given) != set(SIDES):
@@ -161,6 +164,7 @@ class Monitor:
         self.shutdown = shutdown if shutdown is not None else threading.Event()
         self.started_at = datetime.now(UTC)
         self.data_dir = Path(config.data_dir)
+        self.store = store  # None: results go straight to the database
         self.grabber = PairGrabber(
             readers["left"],
             readers["right"],
@@ -190,6 +194,7 @@ class Monitor:
                 session_factory=session_factory,
                 data_dir=self.data_dir,
                 params=params,
+                store=store,
             )
             self._views[view.name] = _ViewState(view, flagged, context)
         self._camera_lock = threading.Lock()  # the domes: one view at a time
@@ -281,6 +286,15 @@ class Monitor:
             extra["calibration_problems"] = problems
         if self._camera_holder is not None:
             extra["cameras_held_by"] = self._camera_holder
+        stats = self.store.stats() if self.store is not None else None
+        if stats is not None:
+            extra["store_and_forward"] = {
+                "queued": stats.records,
+                "bytes": stats.bytes,
+                "oldest_age_s": stats.oldest_age_s,
+                "dropped": stats.dropped_total,
+                "rejected": stats.rejected_total,
+            }
         cameras = tuple(self._camera_health(side) for side in SIDES)
         return MonitorStatus(self.config.tower_id, self.started_at, cameras, views, extra)
 
@@ -289,8 +303,21 @@ class Monitor:
         self._state(view).flagged.flag(candidate)
 
     def run_cycle_now(self, view: str) -> int:
-        """Run one cycle of the view now (trigger "api") and wait for it; its cycle id."""
-        return self.run_view_cycle(view, "api").cycle_id
+        """Run one cycle of the view now (trigger "api") and wait for it; its cycle id.
+
+        MonitorError when the database was away and the results were queued on disk."""
+        outcome = self.run_view_cycle(view, "api")
+        if outcome.cycle_id is None:
+            raise MonitorError(
+                f"view {view}: the database is unavailable; the cycle ran ({outcome.outcome}) "
+                "and its results are queued on disk until it returns"
+            )
+        return outcome.cycle_id
+
+    def drain_spool(self) -> None:
+        """Write queued cycle reports to the database (the scheduler's store-and-forward job)."""
+        if self.store is not None:
+            self.store.drain()
 
     def capture_reference(self, view: str) -> ReferenceCapture:
         """Frames and reported poses of both domes where they stand (they are not moved)."""
@@ -337,12 +364,13 @@ class Monitor:
         finally:
             state.lock.release()
         logger.info(
-            "view %s: cycle %d (%s) %s%s",
+            "view %s: cycle %s (%s) %s%s%s",
             view,
-            outcome.cycle_id,
+            outcome.cycle_id if outcome.cycle_id is not None else "(no row yet)",
             trigger,
             outcome.outcome,
             f": {outcome.fault}" if outcome.fault else "",
+            " [queued: database away]" if outcome.queued else "",
         )
         return outcome
 

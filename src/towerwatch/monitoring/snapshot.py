@@ -12,6 +12,7 @@ path stored in the database is relative to data_dir so the directory can move.
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -201,8 +202,9 @@ def annotate_fig17(
     return img
 
 
-def snapshot_relpath(view: str, cycle_id: int, at: datetime) -> Path:
-    """The snapshot's path relative to data_dir (UTC date of `at`).
+def snapshot_relpath(view: str, cycle_id: int | str, at: datetime) -> Path:
+    """The snapshot's path relative to data_dir (UTC date of `at`); a cycle without a row yet
+    (its results queued while the database is away) is named by its report uid.
 
     >>> str(snapshot_relpath("span12", 7, datetime(2026, 5, 1, 23, 30, tzinfo=UTC)))
     'snapshots/span12/2026-05-01/cycle-7.jpg'
@@ -210,13 +212,16 @@ def snapshot_relpath(view: str, cycle_id: int, at: datetime) -> Path:
     if not view or "/" in view or view in (".", ".."):
         raise ValueError(f"view name {view!r} cannot be a directory name")
     day = at.astimezone(UTC).strftime("%Y-%m-%d")
-    return Path(SNAPSHOT_DIR) / view / day / f"cycle-{int(cycle_id)}.jpg"
+    name = str(int(cycle_id)) if isinstance(cycle_id, int) else str(cycle_id)
+    if not re.fullmatch(r"[0-9A-Za-z-]{1,64}", name):
+        raise ValueError(f"cycle name {name!r} cannot be a file name")
+    return Path(SNAPSHOT_DIR) / view / day / f"cycle-{name}.jpg"
 
 
 def write_snapshot(
     data_dir: Path,
     view: str,
-    cycle_id: int,
+    cycle_id: int | str,
     image_bgr: NDArray[np.uint8],
     *,
     at: datetime | None = None,
@@ -228,5 +233,5 @@ def write_snapshot(
     if not ok:
         raise SnapshotError(f"view {view}: snapshot of cycle {cycle_id} cannot be encoded")
     write_atomic(Path(data_dir) / rel, buf.tobytes())
-    logger.info("view %s: snapshot of cycle %d written to %s", view, cycle_id, rel)
+    logger.info("view %s: snapshot of cycle %s written to %s", view, cycle_id, rel)
     return rel.as_posix()

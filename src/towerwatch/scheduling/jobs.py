@@ -32,6 +32,7 @@ logger = logging.getLogger(__name__)
 VIEW_JOB_PREFIX = "view:"
 HEALTH_JOB_ID = "health"
 RETENTION_JOB_ID = "retention"
+DRAIN_JOB_ID = "spool-drain"
 
 
 class ScheduledMonitor(Protocol):
@@ -74,8 +75,10 @@ def build_scheduler(
     config: TowerConfig,
     monitor: ScheduledMonitor,
     retention_job: Callable[[], object] | None = None,
+    drain_job: Callable[[], object] | None = None,
 ) -> BackgroundScheduler:
-    """A not yet started BackgroundScheduler (UTC) with the view, health and retention jobs."""
+    """A not yet started BackgroundScheduler (UTC) with the view, health, retention and
+    store-and-forward drain jobs."""
     schedule = config.schedule
     views = [v for v in config.views if v.enabled]
     scheduler = BackgroundScheduler(
@@ -121,6 +124,17 @@ def build_scheduler(
             max_instances=1,
             coalesce=True,
             misfire_grace_time=max(1, math.ceil(schedule.retention_interval_s)),
+        )
+    if drain_job is not None:
+        interval_s = config.storage.spool_drain_interval_s
+        scheduler.add_job(
+            drain_job,
+            IntervalTrigger(seconds=interval_s, timezone=UTC),
+            id=DRAIN_JOB_ID,
+            name="store-and-forward drain",
+            max_instances=1,
+            coalesce=True,
+            misfire_grace_time=max(1, math.ceil(interval_s)),
         )
     logger.info(
         "scheduler: %d view jobs (%s), health every %g s",

@@ -132,6 +132,7 @@ class Cycle(Base):
         Index("ix_cycles_started", "started"),
         # Keyset pagination, newest first per view: (view, id DESC).
         Index("ix_cycles_view_id", "view", "id"),
+        Index("ux_cycles_report_uid", "report_uid", unique=True),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -154,6 +155,8 @@ class Cycle(Base):
     trigger: Mapped[str] = mapped_column(String(16), default="schedule", server_default="schedule")
     snapshot_path: Mapped[str | None] = mapped_column(Text)  # relative to the tower's data_dir
     detections: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # The store-and-forward report this row was written from (storage.forward); unique.
+    report_uid: Mapped[str | None] = mapped_column(String(36))
 
     measurements: Mapped[list[Measurement]] = relationship(
         back_populates="cycle", cascade="all, delete-orphan", passive_deletes=True

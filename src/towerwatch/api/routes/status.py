@@ -8,10 +8,17 @@ import logging
 from fastapi import APIRouter, HTTPException, Request, status
 
 from towerwatch.api.deps import OptionalMonitorDep, SessionDep, ViewerKey
-from towerwatch.api.schemas import CameraStatus, DatabaseStatus, Status, ViewStatus
+from towerwatch.api.schemas import (
+    CameraStatus,
+    DatabaseStatus,
+    Status,
+    StoreAndForwardStatus,
+    ViewStatus,
+)
 from towerwatch.monitoring.service import MonitorError, ViewRuntime
 from towerwatch.storage.calibrations import active_calibrations
 from towerwatch.storage.cycles import last_cycle_per_view
+from towerwatch.storage.forward import database_unavailable
 
 logger = logging.getLogger(__name__)
 
@@ -40,8 +47,18 @@ def status_route(
         started_at = live.started_at
         cameras = [CameraStatus.from_health(camera) for camera in live.cameras]
         runtimes = {view.name: view for view in live.views}
-    last = last_cycle_per_view(session)
-    active = active_calibrations(session)
+    spool = live.extra.get("store_and_forward") if monitor is not None else None
+    database = DatabaseStatus(ok=True)
+    try:
+        last = last_cycle_per_view(session)
+        active = active_calibrations(session)
+    except Exception as exc:
+        if not database_unavailable(exc):
+            raise
+        session.rollback()
+        logger.warning("status: database unavailable: %s", str(exc).splitlines()[0][:200])
+        last, active = {}, {}
+        database = DatabaseStatus(ok=False, detail="database unavailable")
     names = list(runtimes) if monitor is not None else sorted(set(last) | set(active))
     views = [
         ViewStatus.build(name, runtimes.get(name), last.get(name), active.get(name))
@@ -53,5 +70,6 @@ def status_route(
         monitor=monitor is not None,
         cameras=cameras,
         views=views,
-        database=DatabaseStatus(ok=True),
+        database=database,
+        store_and_forward=StoreAndForwardStatus(**spool) if spool else None,
     )
