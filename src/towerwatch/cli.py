@@ -19,6 +19,7 @@ from towerwatch.geometry.errors import InputError
 COMMANDS = (
     "calibrate",
     "locate",
+    "match",
     "checkerboard",
     "reproduce",
     "sim-cameras",

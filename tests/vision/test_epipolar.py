@@ -18,6 +18,7 @@ from towerwatch.vision.epipolar import (
     AMBIGUOUS,
     AT_END,
     BORDER,
+    DEPTH_EDGE,
     LEFT_RIGHT,
     NO_SEGMENT,
     OUT_OF_RANGE,
@@ -323,3 +324,107 @@ def test_bad_arrays_raise_value_errors_naming_the_problem() -> None:
         match_along_epipolar(good, good, (50.0, 50.0), cam_l, cam_r, (0.0, 10.0))
     with pytest.raises(ValueError, match="window_px"):
         MatchParams(window_px=14)
+    with pytest.raises(ValueError, match="half_tol_px"):
+        MatchParams(half_tol_px=-0.5)
+    with pytest.raises(ValueError, match="max_refined"):
+        MatchParams(max_refined=1)
+
+
+def test_coarse_to_fine_search_agrees_with_the_exhaustive_one(
+    grays: tuple[Gray, Gray], cameras: tuple[Camera, Camera]
+) -> None:
+    """The proxy only picks where to look: answers equal scoring every sample exactly."""
+    exhaustive = MatchParams(exhaustive=True)
+    same, n = 0, 0
+    for X in _wall_points(cameras, 20):
+        uv = project(cameras[0], X)[0]
+        fast = match_along_epipolar(grays[0], grays[1], (uv[0], uv[1]), *cameras, DEPTHS)
+        ref = match_along_epipolar(grays[0], grays[1], (uv[0], uv[1]), *cameras, DEPTHS, exhaustive)
+        n += 1
+        assert fast.reason.split(":")[0] == ref.reason.split(":")[0], (fast, ref)
+        if ref.uv_right is not None:
+            assert fast.uv_right is not None
+            assert np.allclose(fast.uv_right, ref.uv_right, atol=1e-4)
+            assert fast.score == pytest.approx(ref.score, abs=1e-4)
+            same += 1
+    assert n >= 50 and same >= 0.5 * n
+
+
+@pytest.mark.parametrize("exhaustive", [False, True])
+@pytest.mark.parametrize("decoy_frac_px", [0.0, 0.5])
+def test_a_rival_between_pixels_is_still_seen(exhaustive: bool, decoy_frac_px: float) -> None:
+    """An exact copy of the patch half a pixel off the integer grid still makes it ambiguous.
+
+    The coarse proxy reads integer pixels, where such a rival scores lowest; it must still be
+    refined and counted as the runner-up.
+    """
+    left_cam, right_cam = _rectified_pair()
+    rng = np.random.default_rng(6)
+    left = _band_limited((200, 400), 0.0, seed=11)
+    right = _band_limited((200, 400), 0.0, seed=12)
+    field = _band_limited((25, 200), 0.0, seed=13)
+    shifted = _band_limited((25, 200), decoy_frac_px, seed=13)  # the field moved by the fraction
+    rows = slice(88, 113)
+    left[rows, 188:213] = field[:, 50:75]  # the query's patch, centred on u = 200
+    right[rows, 138:163] = field[:, 50:75]  # its copy at disparity 50 px (10 m) ...
+    right[rows, 168:193] = shifted[:, 50:75]  # ... and a decoy centred on 180 + fraction
+    lg = np.clip(left + rng.normal(0, 1.0, left.shape), 0, 255).round().astype(np.uint8)
+    rg = np.clip(right + rng.normal(0, 1.0, left.shape), 0, 255).round().astype(np.uint8)
+    params = MatchParams(exhaustive=exhaustive)
+    m = match_along_epipolar(lg, rg, (200.0, 100.0), left_cam, right_cam, (5.0, 100.0), params)
+    assert m.uv_right is None and m.reason.startswith(AMBIGUOUS), m
+    assert m.score > 0.95
+
+
+def _depth_step_pair(d_back_px: float, d_front_px: float) -> tuple[Gray, Gray, int]:
+    """A contrasty background plane and a faint foreground slab, columns [300, 500) in the left."""
+    back_l, back_r = (_band_limited((480, 640), -s, seed=21) for s in (0.0, d_back_px))
+    front_l, front_r = (
+        128 + 0.2 * (_band_limited((480, 640), -s, seed=22) - 128) for s in (0.0, d_front_px)
+    )
+    u = np.arange(640)[None, :]
+    edge = 500
+    left = np.where((u >= 300) & (u < edge), front_l, back_l)
+    right = np.where((u >= 300 - d_front_px) & (u < edge - d_front_px), front_r, back_r)
+    rng = np.random.default_rng(0)
+    lg, rg = (
+        np.clip(im + rng.normal(0, 1.0, im.shape), 0, 255).round().astype(np.uint8)
+        for im in (left, right)
+    )
+    return lg, rg, edge
+
+
+def test_window_straddling_a_depth_edge_is_refused() -> None:
+    """Foreground pixels near its edge, whose window sees the contrasty background: no fattening.
+
+    Without the half-window check their windows match at the background's disparity, 3 px off.
+    """
+    left_cam, right_cam = _rectified_pair()
+    d_back, d_front = 10.0, 13.0
+    lg, rg, edge = _depth_step_pair(d_back, d_front)
+    wrong_without, wrong, answered, edge_refusals, n = 0, 0, 0, 0, 0
+    for v in (120.0, 240.0, 360.0):
+        for u in range(edge - 14, edge + 12):
+            truth = u - (d_front if u < edge else d_back)
+            off = match_along_epipolar(
+                lg,
+                rg,
+                (float(u), v),
+                left_cam,
+                right_cam,
+                (10.0, 100.0),
+                MatchParams(half_tol_px=0),
+            )
+            m = match_along_epipolar(lg, rg, (float(u), v), left_cam, right_cam, (10.0, 100.0))
+            n += 1
+            if off.uv_right is not None and abs(off.uv_right[0] - truth) > 2.0:
+                wrong_without += 1
+            if m.uv_right is None:
+                edge_refusals += m.reason.startswith(DEPTH_EDGE)
+                continue
+            answered += 1
+            wrong += abs(m.uv_right[0] - truth) > 1.0
+    assert wrong_without >= 9  # the trap is real
+    assert wrong == 0
+    assert edge_refusals >= wrong_without
+    assert answered >= 0.5 * n

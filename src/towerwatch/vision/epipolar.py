@@ -2,10 +2,24 @@
 
 The left pixel is undistorted and back-projected to a ray; points on the ray at depths (z in
 the left camera frame, metres) are projected into the right camera, with its distortion,
-which traces the epipolar curve. The curve is resampled every `step_px` (0.25 px) of arc
-length, and at each sample the zero-mean normalized cross-correlation (ZNCC) of a square gray
-window against the left window around `uv_left` is scored. Both images are first smoothed by a
-Gaussian of about a pixel, and windows are read with bicubic interpolation (cv2.remap).
+which traces the epipolar curve. The curve is sampled every `step_px` (0.25 px) of arc
+length; the score of a sample is the zero-mean normalized cross-correlation (ZNCC) of the
+square gray window read there with bicubic interpolation (cv2.remap) against the left window
+around `uv_left`. Both images are first smoothed by a Gaussian of about a pixel. Following the
+exact (distorted) curve in the original images is equivalent to rectifying both images and
+searching along a row, without resampling every image once more before the sub-pixel reads.
+
+Coarse to fine: scoring all ~2600 samples of a 650 px segment would read as many bicubic
+windows. Instead a proxy is computed first: ZNCC at every integer pixel of a thin band around
+the curve (cv2.matchTemplate, piece by piece), interpolated bilinearly at the samples. It
+equals the exact score at integer positions and underrates a peak between them by at most
+about k/8 per axis (k = -d2(ZNCC)/ds2, below 0.5 per px^2 once smoothed by a pixel), so a peak
+of the exact score shows in the proxy within about a pixel, lowered by less than
+`coarse_slack` (0.15). The best proxy peak, and every other whose proxy comes within
+`min_margin + coarse_slack` of it (at most `max_refined`, 2 px apart), are refined by exact
+samples, climbing to the local maximum of the exact score. The best peak, its parabola,
+its runner-up and its fall half a window away are then read from exact samples only, as the
+exhaustive search (`MatchParams(exhaustive=True)`, the reference of the tests) does.
 
 Sub-pixel refinement, and why it does not pixel-lock: a least-squares parabola is fitted to
 the score samples within +-1 px of the best one. Pixel locking, the pull of a sub-pixel
@@ -26,13 +40,17 @@ window leaves the image; the window is textureless; the best score is low; a sec
 peak (more than half a window away) competes; the best lies outside the depth range or at an
 end of the searched curve; the peak is flat (the score hardly falls within half a window, as
 along an edge parallel to the epipolar line, or the peak is much flatter than the window's own
-texture implies, as for a look-alike); or matching back from the right point along its
-epipolar curve in the left image does not land within `max_lr_px` of `uv_left`.
+texture implies, as for a look-alike); the halves of the window disagree on where the match
+lies (a depth edge or an occlusion: see `_halves_disagree`); or matching back from the right
+point along its epipolar curve in the left image does not land within `max_lr_px` of
+`uv_left`. On the Middlebury 2014 motorcycle pair the half-window check cuts the share of
+answers wrong by more than 2 px from 10 % to 5 % (benchmarks/run_match.py).
 Images in, numbers out: no I/O.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -44,11 +62,18 @@ from towerwatch.geometry.camera import Camera, normalized_from_pixels, project
 
 Array = NDArray[np.float64]
 Gray = NDArray[np.uint8]
+Index = NDArray[np.intp]
 
 _DENSE_SAMPLES = 513  # inverse-depth samples used to measure the curve before resampling
 _CUBIC_MARGIN_PX = 2.0  # bicubic reading needs two pixels beyond the window
 _REMAP_ROWS = 30000  # cv2.remap refuses maps with SHRT_MAX rows or more
 _FAR_EXTENSION = 100.0  # the search runs to 100 x the far depth: effectively infinity
+_PIECE_MAX_PX = 256.0  # longest piece of curve scored by one cv2.matchTemplate call ...
+_PIECE_ACROSS_PX = 8.0  # ... and the most it may run across its main axis (a thin band)
+_NMS_PX = 2.0  # proxy peaks closer than this to a better one climb to the same exact peak
+_MAX_CLIMB = 16  # steps of one pixel an exact climb may take from a proxy peak
+_FLAT_STD = 1e-3  # a window with a gray std below this scores 0 (float32 rounding)
+_BACK_TOPS = 3  # proxy peaks refined for the back-match
 
 # reasons (each message starts with one of these words)
 OUTSIDE = "outside image"
@@ -61,6 +86,7 @@ AT_END = "peak at end of search range"
 OUT_OF_RANGE = "outside depth range"
 FLAT = "flat peak"
 LEFT_RIGHT = "left-right check failed"
+DEPTH_EDGE = "depth edge"
 
 
 @dataclass(frozen=True)
@@ -88,6 +114,12 @@ class MatchParams:
     max_sigma_px: float = 1.0  # a peak locating the match worse than this is refused
     min_drop: float = 0.025  # the score must fall this much half a window either side of the peak
     min_curvature_ratio: float = 0.15  # peak curvature / the curvature the window's texture implies
+    exhaustive: bool = False  # score every sample exactly (the slow reference of the tests)
+    coarse_slack: float = 0.15  # proxy error allowed for when choosing the peaks to refine
+    max_refined: int = 12  # proxy peaks refined at most, best first (best and rivals)
+    half_tol_px: float = 0.5  # half-windows' mean peak this close to the peak (0: no check) ...
+    max_slant_px: float = 3.0  # ... and the two of a pair this close to each other ...
+    half_reach_px: float = 3.0  # ... searched this far either side of it (see DEPTH_EDGE)
 
     def __post_init__(self) -> None:
         if self.window_px < 3 or self.window_px % 2 == 0:
@@ -98,6 +130,10 @@ class MatchParams:
             raise ValueError("presmooth_px must be >= 0 and fit_half_px >= step_px")
         if self.lr_depth_factor < 1.0 or self.search_near_factor < 1.0:
             raise ValueError("lr_depth_factor and search_near_factor must be >= 1")
+        if self.coarse_slack < 0.0 or self.max_refined < 2:
+            raise ValueError("coarse_slack must be >= 0 and max_refined >= 2")
+        if self.half_tol_px < 0.0 or self.max_slant_px <= 0.0 or self.half_reach_px < 1.0:
+            raise ValueError("half_tol_px must be >= 0, max_slant_px > 0, half_reach_px >= 1")
 
 
 @dataclass(frozen=True)
@@ -111,9 +147,18 @@ class EpipolarMatch:
 
 
 @dataclass(frozen=True)
+class _Ray:
+    """The viewing ray of a pixel: GCS centre and direction along which z_cam grows by 1."""
+
+    center_gcs: Array
+    d_gcs: Array
+
+
+@dataclass(frozen=True)
 class _Curve:
     """Samples of an epipolar segment: pixels (n, 2), inverse depths (n,), arc length (n,)."""
 
+    ray: _Ray  # the ray whose image the curve is
     uv: Array
     inv_depth: Array
     s_px: Array
@@ -148,11 +193,15 @@ def _check_gray(image: object, what: str) -> Gray:
     return out
 
 
+@functools.lru_cache(maxsize=8)
 def _offsets(window_px: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Window offsets (du, dv), each (window_px**2,), row-major."""
+    """Window offsets (du, dv), each (window_px**2,), row-major (cached: read-only)."""
     h = window_px // 2
     dv, du = np.mgrid[-h : h + 1, -h : h + 1].astype(np.float32)
-    return du.ravel(), dv.ravel()
+    du, dv = du.ravel(), dv.ravel()
+    du.flags.writeable = False
+    dv.flags.writeable = False
+    return du, dv
 
 
 @dataclass(frozen=True)
@@ -171,9 +220,11 @@ def _patch(image: Gray, uv: Array, reach_px: float, sigma_px: float) -> _Patch:
     that depends on the fractional position, which would make the score ripple with a period
     of one pixel; after a Gaussian of about a pixel, the noise is already correlated over that
     scale and the ripple, and with it the pull towards half-pixel positions, mostly goes.
+    The crop reaches 4 sigma (OpenCV's float kernel radius) beyond, so that it is smoothed as
+    the whole image would be.
     """
     h, w = image.shape
-    pad = reach_px + (math.ceil(3.0 * sigma_px) if sigma_px > 0 else 0) + 1
+    pad = reach_px + (math.ceil(4.0 * sigma_px) if sigma_px > 0 else 0) + 1
     u0 = max(0, math.floor(float(uv[:, 0].min()) - pad))
     v0 = max(0, math.floor(float(uv[:, 1].min()) - pad))
     u1 = min(w, math.ceil(float(uv[:, 0].max()) + pad) + 1)
@@ -202,15 +253,15 @@ def _windows(patch: _Patch, uv: Array, window_px: int) -> NDArray[np.float32]:
 
 
 def _zncc(template: NDArray[np.float32], windows: NDArray[np.float32]) -> Array:
-    """ZNCC (n,) of one template (m,) against windows (n, m); 0 where a window is flat."""
-    a = template.astype(np.float64) - float(template.mean())
-    a_norm = float(np.linalg.norm(a))
-    b = windows.astype(np.float64)
-    b -= b.mean(axis=1, keepdims=True)
-    b_norm = np.linalg.norm(b, axis=1)
-    den = a_norm * b_norm
-    num = b @ a
-    out: Array = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0)
+    """ZNCC (n,) of one template (m,) against windows (n, m), in float32; 0 where flat."""
+    a = template - np.float32(template.mean())
+    b = windows - windows.mean(axis=1, keepdims=True, dtype=np.float32)
+    a_norm = float(np.sqrt(a @ a))
+    b_norm = np.sqrt(np.einsum("ij,ij->i", b, b)).astype(np.float64)
+    num = (b @ a).astype(np.float64)
+    flat = _FLAT_STD * math.sqrt(template.size)
+    ok = (b_norm > flat) & (a_norm > flat)
+    out: Array = np.where(ok, num / np.maximum(a_norm * b_norm, 1e-30), 0.0)
     return out
 
 
@@ -226,25 +277,28 @@ def _inside(uv: Array, size: tuple[int, int], margin: float) -> NDArray[np.bool_
     )
 
 
-def _points_on_ray(cam: Camera, uv: tuple[float, float], inv_depth: Array) -> Array:
-    """GCS points (n, 3) on the ray of pixel uv at camera-frame depths 1 / inv_depth."""
+def _ray(cam: Camera, uv: tuple[float, float]) -> _Ray:
+    """The ray of pixel uv (undistorted once: the iteration costs more than a whole curve)."""
     xn = normalized_from_pixels(cam, np.array([uv], dtype=np.float64))[0]
-    d_gcs = cam.R.T @ np.array([xn[0], xn[1], 1.0])  # z_cam grows by 1 per unit along d_gcs
-    X: Array = cam.center_gcs[None, :] + (1.0 / inv_depth)[:, None] * d_gcs[None, :]
+    return _Ray(cam.center_gcs, cam.R.T @ np.array([xn[0], xn[1], 1.0]))
+
+
+def _points_on_ray(ray: _Ray, inv_depth: Array) -> Array:
+    """GCS points (n, 3) on the ray at camera-frame depths 1 / inv_depth."""
+    X: Array = ray.center_gcs[None, :] + (1.0 / inv_depth)[:, None] * ray.d_gcs[None, :]
     return X
 
 
 def _curve(
-    cam_from: Camera,
+    ray: _Ray,
     cam_to: Camera,
-    uv_from: tuple[float, float],
     depth_range_m: tuple[float, float],
     step_px: float,
 ) -> _Curve | None:
-    """The epipolar segment of uv_from in cam_to, resampled every step_px; None if behind."""
+    """The epipolar segment of a ray in cam_to, resampled every step_px; None if behind."""
     near, far = depth_range_m
     w_dense = np.linspace(1.0 / near, 1.0 / far, _DENSE_SAMPLES)
-    X = _points_on_ray(cam_from, uv_from, w_dense)
+    X = _points_on_ray(ray, w_dense)
     in_front = (X @ cam_to.R.T + cam_to.t)[:, 2] > 1e-3
     if not np.any(in_front):
         return None
@@ -257,73 +311,197 @@ def _curve(
     s = s[s <= s_dense[-1] + 1e-9] if s_dense[-1] > 0 else s[:1]
     # depths from arc length, then projected exactly, so every sample lies on the curve
     w: Array = np.asarray(np.interp(s, s_dense, w_dense), dtype=np.float64)
-    uv = project(cam_to, _points_on_ray(cam_from, uv_from, w))
-    return _Curve(uv, w, s)
+    uv = project(cam_to, _points_on_ray(ray, w))
+    return _Curve(ray, uv, w, s)
 
 
-def _at_arc(
-    curve: _Curve,
-    cam_from: Camera,
-    cam_to: Camera,
-    uv_from: tuple[float, float],
-    s_px: float,
-) -> tuple[float, float]:
+def _at_arc(curve: _Curve, cam_to: Camera, s_px: float) -> tuple[float, float]:
     """The point of the curve at arc length s_px (pixels in cam_to)."""
     w = float(np.interp(s_px, curve.s_px, curve.inv_depth))
-    uv = project(cam_to, _points_on_ray(cam_from, uv_from, np.array([w])))[0]
+    uv = project(cam_to, _points_on_ray(curve.ray, np.array([w])))[0]
     return float(uv[0]), float(uv[1])
 
 
-def _peak(
-    scores: Array, valid: NDArray[np.bool_], step_px: float, exclude_px: float, fit_half_px: float
-) -> _Peak:
-    """The best valid sample, refined by a parabola over +-fit_half_px, and its competition."""
-    masked = np.where(valid, scores, -np.inf)
-    k = int(np.argmax(masked))
-    half = max(1, round(fit_half_px / step_px))
-    lo, hi = max(0, k - half), min(len(scores), k + half + 1)
-    idx = np.arange(lo, hi)
-    idx = idx[valid[lo:hi]]
-    offset, curvature, best = 0.0, math.nan, float(scores[k])
+class _Scores:
+    """Exact ZNCC at the samples of a curve, computed on demand and kept.
+
+    `values` is nan where not computed yet and -inf where the window leaves the image.
+    """
+
+    def __init__(
+        self, template: NDArray[np.float32], patch: _Patch, curve: _Curve, valid: NDArray[np.bool_]
+    ) -> None:
+        self.template = template
+        self.window_px = math.isqrt(template.size)
+        self.patch = patch
+        self.uv = curve.uv
+        self.valid = valid
+        self.values: Array = np.where(valid, math.nan, -math.inf)
+
+    def ensure(self, idx: Index) -> None:
+        """Compute the scores of samples idx (indices within the curve) not known yet."""
+        todo = np.unique(idx[np.isnan(self.values[idx])])
+        if todo.size:
+            windows = _windows(self.patch, self.uv[todo], self.window_px)
+            self.values[todo] = _zncc(self.template, windows)
+
+    def span(self, lo: int, hi: int) -> Array:
+        """The scores of samples lo..hi (inclusive, clipped to the curve), computing the missing."""
+        lo, hi = max(0, lo), min(len(self.values) - 1, hi)
+        self.ensure(np.arange(lo, hi + 1))
+        out: Array = self.values[lo : hi + 1]
+        return out
+
+    def climb(self, start: int, reach: int) -> int:
+        """The local maximum of the exact score reached uphill from sample `start`."""
+        n = len(self.values)
+        lo, hi = start - reach, start + reach
+        j = start
+        for _ in range(_MAX_CLIMB):
+            lo, hi = max(0, lo), min(n - 1, hi)
+            j = lo + int(np.argmax(self.span(lo, hi)))
+            if j == lo and lo > 0 and self.valid[lo - 1]:
+                lo -= reach
+            elif j == hi and hi < n - 1 and self.valid[hi + 1]:
+                hi += reach
+            else:
+                break
+        return j
+
+
+def _proxy(
+    template: NDArray[np.float32], patch: _Patch, curve: _Curve, valid: NDArray[np.bool_]
+) -> Array:
+    """ZNCC at integer pixels near the curve (cv2.matchTemplate), bilinear at the samples.
+
+    -inf where invalid. The curve is cut into pieces short enough that each one's bounding
+    band stays thin, so that few off-curve pixels are scored.
+    """
+    size = math.isqrt(template.size)
+    half = size // 2
+    templ = template.reshape(size, size)
+    out = np.full(len(curve.uv), -np.inf)
+    idx = np.flatnonzero(valid)
+    chord = curve.uv[idx[-1]] - curve.uv[idx[0]]
+    across = min(abs(chord[0]), abs(chord[1])) / max(float(np.hypot(*chord)), 1e-9)
+    piece_px = min(_PIECE_MAX_PX, _PIECE_ACROSS_PX / max(across, 1e-9))
+    step_px = float(curve.s_px[1] - curve.s_px[0]) if len(curve.s_px) > 1 else 1.0
+    n_piece = max(4, int(piece_px / step_px))
+    for i0 in range(0, len(idx), n_piece):
+        sel = idx[i0 : i0 + n_piece]
+        u = curve.uv[sel, 0] - patch.u0
+        v = curve.uv[sel, 1] - patch.v0
+        iu0, iv0 = math.floor(float(u.min())), math.floor(float(v.min()))
+        iu1, iv1 = math.floor(float(u.max())) + 1, math.floor(float(v.max())) + 1
+        region = patch.image[iv0 - half : iv1 + half + 1, iu0 - half : iu1 + half + 1]
+        res = np.asarray(cv2.matchTemplate(region, templ, cv2.TM_CCOEFF_NORMED), np.float64)
+        fu, fv = u - iu0, v - iv0
+        a = np.minimum(fu.astype(np.intp), res.shape[1] - 2)
+        b = np.minimum(fv.astype(np.intp), res.shape[0] - 2)
+        tu, tv = fu - a, fv - b
+        out[sel] = (1 - tv) * ((1 - tu) * res[b, a] + tu * res[b, a + 1]) + tv * (
+            (1 - tu) * res[b + 1, a] + tu * res[b + 1, a + 1]
+        )
+    return out
+
+
+def _proxy_tops(proxy: Array, step_px: float, within: float, n_max: int) -> list[int]:
+    """Samples where the proxy peaks, best first: within `within` of the best, n_max at most.
+
+    A peak closer than _NMS_PX to a better one is dropped (its climb would end on the same
+    exact peak). Ends of the curve count as peaks when the proxy rises towards them.
+    """
+    padded = np.concatenate([[-np.inf], proxy, [-np.inf]])
+    inner = padded[1:-1]
+    local = (inner >= padded[:-2]) & (inner >= padded[2:]) & np.isfinite(inner)
+    cand = np.flatnonzero(local & (inner >= float(inner.max()) - within))
+    cand = cand[np.argsort(-proxy[cand], kind="stable")]
+    sep = _NMS_PX / step_px
+    kept: list[int] = []
+    for i in cand.tolist():
+        if all(abs(i - j) > sep for j in kept):
+            kept.append(i)
+            if len(kept) == n_max:
+                break
+    return kept
+
+
+def _peak(scores: _Scores, tops: list[int], step_px: float, p: MatchParams) -> _Peak:
+    """The best of the exact local maxima `tops`, refined by a parabola, and its competition.
+
+    The runner-up is the best of `tops` farther than half a window from the best (and not at
+    an end of the curve); the drop is read at half a window on either side.
+    """
+    vals = scores.values
+    n = len(vals)
+    k = max(tops, key=lambda i: float(vals[i]))
+    half = max(1, round(p.fit_half_px / step_px))
+    exclude_px = float(p.window_px // 2)
+    n_half = max(1, round(exclude_px / step_px))
+    lo, hi = max(0, k - half), min(n, k + half + 1)
+    # the farthest valid samples within half a window on either side, for the drop
+    sides = (np.arange(max(0, k - n_half), k), np.arange(min(n - 1, k + n_half), k, -1))
+    far = [int(side[scores.valid[side]][0]) for side in sides if np.any(scores.valid[side])]
+    scores.ensure(np.concatenate([np.arange(lo, hi), np.array(far, dtype=np.intp)]))
+    idx = np.arange(lo, hi)[scores.valid[lo:hi]]
+    offset, curvature, best = 0.0, math.nan, float(vals[k])
     if len(idx) >= 3:
         x = (idx - k) * step_px
-        a, b, c = np.polyfit(x, scores[idx], 2)
+        a, b, c = np.polyfit(x, vals[idx], 2)
         if a < 0:
-            offset = float(np.clip(-b / (2 * a), -fit_half_px, fit_half_px))
+            offset = float(np.clip(-b / (2 * a), -p.fit_half_px, p.fit_half_px))
             curvature = float(-2 * a)
             best = min(float(c - b * b / (4 * a)), 1.0)  # ZNCC <= 1; the vertex may overshoot
-    # runner-up: the best local maximum farther than exclude_px from the peak
-    inner = masked[1:-1]
-    local = np.zeros(len(scores), dtype=bool)
-    if len(scores) >= 3:
-        local[1:-1] = (inner >= masked[:-2]) & (inner >= masked[2:]) & np.isfinite(inner)
-    far = np.abs(np.arange(len(scores)) - k) * step_px > exclude_px
-    rivals = masked[local & far]
-    second = float(rivals.max()) if rivals.size else -math.inf
+    rivals = [float(vals[i]) for i in tops if 0 < i < n - 1 and abs(i - k) * step_px > exclude_px]
+    second = max(rivals, default=-math.inf)
     # the fall of the score half a window away (or at the last valid sample before that)
-    n_half = max(1, round(exclude_px / step_px))
-    drops = []
-    for side in (masked[max(0, k - n_half) : k][::-1], masked[k + 1 : k + n_half + 1]):
-        seen = np.flatnonzero(np.isfinite(side))
-        drops.append(best - float(side[seen[-1]]) if seen.size else math.inf)
-    return _Peak(k, offset, best, curvature, second, min(drops))
+    drop = min((best - float(vals[i]) for i in far), default=math.inf)
+    return _Peak(k, offset, best, curvature, second, drop)
+
+
+@dataclass(frozen=True)
+class _Found:
+    """The outcome of one search: the peak, which samples were valid, the smoothed crop."""
+
+    peak: _Peak
+    valid: NDArray[np.bool_]
+    patch: _Patch
 
 
 def _search(
     template: NDArray[np.float32],
     image: Gray,
     curve: _Curve,
-    params: MatchParams,
-) -> tuple[Array, NDArray[np.bool_]]:
-    """ZNCC scores along the curve, and which samples had their window inside the image."""
+    p: MatchParams,
+    rivals: bool,
+) -> _Found | None:
+    """The best ZNCC peak along the curve (and, if `rivals`, honest competition); None if off.
+
+    The crop reaches fit_half_px (rounded up) further than the windows need, so that a
+    template can be read from it at the refined peak.
+    """
     h, w = image.shape
-    half = params.window_px // 2
+    half = p.window_px // 2
     valid = _inside(curve.uv, (w, h), half + _CUBIC_MARGIN_PX)
-    scores = np.full(len(curve.uv), -np.inf)
-    if np.any(valid):
-        patch = _patch(image, curve.uv[valid], half + _CUBIC_MARGIN_PX, params.presmooth_px)
-        scores[valid] = _zncc(template, _windows(patch, curve.uv[valid], params.window_px))
-    return scores, valid
+    if not np.any(valid):
+        return None
+    reach = half + _CUBIC_MARGIN_PX + math.ceil(p.fit_half_px)
+    patch = _patch(image, curve.uv[valid], reach, p.presmooth_px)
+    scores = _Scores(template, patch, curve, valid)
+    if p.exhaustive:
+        vals = scores.span(0, len(valid) - 1)
+        inner = vals[1:-1]
+        local = (inner >= vals[:-2]) & (inner >= vals[2:]) & np.isfinite(inner)
+        tops = sorted({int(np.argmax(vals)), *(1 + np.flatnonzero(local)).tolist()})
+    else:
+        within = p.min_margin + p.coarse_slack if rivals else p.coarse_slack
+        n_max = p.max_refined if rivals else _BACK_TOPS
+        starts = _proxy_tops(_proxy(template, patch, curve, valid), p.step_px, within, n_max)
+        step_reach = max(1, round(1.0 / p.step_px))
+        around = np.add.outer(np.array(starts), np.arange(-step_reach, step_reach + 1)).ravel()
+        scores.ensure(np.clip(around, 0, len(valid) - 1))  # one batch; climbs add few
+        tops = sorted({scores.climb(i, step_reach) for i in starts})
+    return _Found(_peak(scores, tops, p.step_px, p), valid, patch)
 
 
 def _template(image: Gray, uv: tuple[float, float], params: MatchParams) -> NDArray[np.float32]:
@@ -346,6 +524,66 @@ def _texture_curvature(template: NDArray[np.float32], window_px: int, tangent: A
     g_t = gx * tangent[0] + gy * tangent[1]
     var = float(T.var())
     return float(np.sum(g_t**2)) / (T.size * var) if var > 0 else 0.0
+
+
+def _halves_disagree(
+    found: _Found, curve: _Curve, template: NDArray[np.float32], peak: _Peak, p: MatchParams
+) -> str:
+    """Why the window's halves disagree on the match ("" when they agree).
+
+    A window that straddles a depth edge matches where its more textured side does, which is
+    wrong for a centre on the other side (foreground fattening); an occluded centre matches
+    a look-alike. Either way the halves of the window (left and right, top and bottom, each
+    with the centre column or row) peak at different places along the curve, and one of them
+    where the whole window does: the pair is off-centre. On a slanted surface the halves of
+    a pair peak apart too, but symmetrically about the whole window's peak. Each textured
+    half is scored on the exact samples within half_reach_px of the peak and located by a
+    parabola; a pair whose mean lies more than half_tol_px from the peak, whose halves lie
+    more than max_slant_px apart, or one of which keeps rising to the reach, refutes the match.
+    """
+    n_w, c = p.window_px, p.window_px // 2
+    reach = max(2, round(p.half_reach_px / p.step_px))
+    lo, hi = max(0, peak.index - reach), min(len(curve.uv) - 1, peak.index + reach)
+    idx = np.arange(lo, hi + 1)
+    idx = idx[found.valid[idx]]
+    windows = _windows(found.patch, curve.uv[idx], n_w).reshape(len(idx), n_w, n_w)
+    T = template.reshape(n_w, n_w)
+    s_peak = (peak.index - int(idx[0])) * p.step_px + peak.offset_px
+    every, head, tail = slice(None), slice(None, c + 1), slice(c, None)
+    pairs = (
+        (("left", every, head), ("right", every, tail)),
+        (("top", head, every), ("bottom", tail, every)),
+    )
+    for pair in pairs:
+        offsets: list[float] = []
+        variance = 0.0
+        for name, rows, cols in pair:
+            t = np.ascontiguousarray(T[rows, cols]).ravel()
+            std = float(t.std())
+            if std < p.min_std:
+                break  # a flat half (sky above a top) says nothing about position
+            z = _zncc(t, np.ascontiguousarray(windows[:, rows, cols]).reshape(len(idx), -1))
+            j = int(np.argmax(z))
+            if j in (0, len(z) - 1):
+                return f"the {name} half of the window peaks beyond {p.half_reach_px:g} px"
+            den = z[j - 1] - 2.0 * z[j] + z[j + 1]
+            if not den < 0:
+                break  # no curvature: no position either
+            s_half = (j + 0.5 * (z[j - 1] - z[j + 1]) / den) * p.step_px
+            offsets.append(s_half - s_peak)
+            # the half's own noise sigma, as for the whole window (see match_along_epipolar)
+            k_half = -den / p.step_px**2
+            sigma = max(p.noise_gray * math.sqrt(2.0 / (k_half * t.size)) / std, p.min_sigma_px)
+            variance += sigma**2
+        if len(offsets) < 2:
+            continue
+        names = f"{pair[0][0]} and {pair[1][0]} halves"
+        spread = 3.0 * math.sqrt(variance)  # 3 sigma of their difference
+        if abs(offsets[1] - offsets[0]) > max(p.max_slant_px, spread):
+            return f"the {names} peak {offsets[1] - offsets[0]:+.1f} px apart"
+        if abs(0.5 * (offsets[0] + offsets[1])) > max(p.half_tol_px, 0.5 * spread):
+            return f"the {names} peak off-centre ({offsets[0]:+.1f}, {offsets[1]:+.1f} px)"
+    return ""
 
 
 def _ambiguous(peak: _Peak, p: MatchParams) -> bool:
@@ -431,14 +669,13 @@ def match_along_epipolar(
     # point refused, instead of the best look-alike inside the range being taken
     near, far = depths
     searched = (near / p.search_near_factor, far * _FAR_EXTENSION)
-    curve = _curve(cam_left, cam_right, (u, v), searched, p.step_px)
+    curve = _curve(_ray(cam_left, (u, v)), cam_right, searched, p.step_px)
     if curve is None:
         return _refuse(f"{NO_SEGMENT}: the depth range lies behind the right camera")
-    scores, valid = _search(template, right, curve, p)
-    if not np.any(valid):
+    found = _search(template, right, curve, p, rivals=True)
+    if found is None:
         return _refuse(f"{NO_SEGMENT}: no window of the segment fits in the right image")
-    half_px = float(p.window_px // 2)
-    peak = _peak(scores, valid, p.step_px, half_px, p.fit_half_px)
+    peak = found.peak
     if peak.score < p.min_score:
         return _refuse(f"{LOW_SCORE}: {peak.score:.2f} < {p.min_score}", peak.score)
     if _ambiguous(peak, p):
@@ -452,7 +689,7 @@ def match_along_epipolar(
             f"{OUT_OF_RANGE}: the best match lies at about {depth_m:.0f} m, outside {depths} m",
             peak.score,
         )
-    if _at_end(peak, valid, p.step_px, p.end_margin_px):
+    if _at_end(peak, found.valid, p.step_px, p.end_margin_px):
         return _refuse(
             f"{AT_END}: the depth may lie outside {searched[0]:.1f}-{searched[1]:.0f} m",
             peak.score,
@@ -480,9 +717,15 @@ def match_along_epipolar(
     if sigma > p.max_sigma_px:
         return _refuse(f"{FLAT}: sigma {sigma:.2f} px > {p.max_sigma_px} px", peak.score)
     s_best = float(curve.s_px[peak.index]) + peak.offset_px
-    uv_right = _at_arc(curve, cam_left, cam_right, (u, v), s_best)
+    split = _halves_disagree(found, curve, template, peak, p) if p.half_tol_px > 0 else ""
+    if split:
+        return _refuse(f"{DEPTH_EDGE}: {split}", peak.score)
+    uv_right = _at_arc(curve, cam_right, s_best)
 
-    back = _match_back(left, right, uv_right, (u, v), cam_left, cam_right, depths, p)
+    # the right template comes from the crop already smoothed for the search (it covers the
+    # windows at the refined peak: see _search)
+    template_right = _windows(found.patch, np.array([uv_right]), p.window_px)[0]
+    back = _match_back(left, template_right, uv_right, curve.ray, cam_left, cam_right, depths, p)
     if back is None:
         return _refuse(f"{LEFT_RIGHT}: no back-match for ({uv_right[0]:.1f}, {uv_right[1]:.1f})")
     miss = math.hypot(back[0] - u, back[1] - v)
@@ -493,32 +736,30 @@ def match_along_epipolar(
 
 def _match_back(
     left: Gray,
-    right: Gray,
+    template_right: NDArray[np.float32],
     uv_right: tuple[float, float],
-    uv_left: tuple[float, float],
+    ray_left: _Ray,
     cam_left: Camera,
     cam_right: Camera,
     depths_left: tuple[float, float],
     p: MatchParams,
 ) -> tuple[float, float] | None:
     """Where the right window at uv_right matches best along its epipolar curve in the left."""
-    h, w = right.shape
+    h, w = left.shape
     if not _inside(np.array([uv_right]), (w, h), p.window_px // 2 + _CUBIC_MARGIN_PX)[0]:
         return None
     # the right camera's depths of the ends of the left ray, widened so the truth is inside
-    X_ends = _points_on_ray(cam_left, uv_left, 1.0 / np.array(depths_left))
+    X_ends = _points_on_ray(ray_left, 1.0 / np.array(depths_left))
     z_right = (X_ends @ cam_right.R.T + cam_right.t)[:, 2]
     if np.any(z_right <= 0):
         return None
     near = float(z_right.min()) / p.lr_depth_factor
     far = float(z_right.max()) * p.lr_depth_factor
-    curve = _curve(cam_right, cam_left, uv_right, (near, far), p.step_px)
+    curve = _curve(_ray(cam_right, uv_right), cam_left, (near, far), p.step_px)
     if curve is None:
         return None
-    template = _template(right, uv_right, p)
-    scores, valid = _search(template, left, curve, p)
-    if not np.any(valid):
+    found = _search(template_right, left, curve, p, rivals=False)
+    if found is None:
         return None
-    peak = _peak(scores, valid, p.step_px, float(p.window_px // 2), p.fit_half_px)
-    s_best = float(curve.s_px[peak.index]) + peak.offset_px
-    return _at_arc(curve, cam_right, cam_left, uv_right, s_best)
+    s_best = float(curve.s_px[found.peak.index]) + found.peak.offset_px
+    return _at_arc(curve, cam_left, s_best)
