@@ -18,6 +18,7 @@ from towerwatch.geometry.errors import InputError
 
 COMMANDS = (
     "calibrate",
+    "propose-survey",
     "locate",
     "match",
     "checkerboard",
