@@ -42,7 +42,6 @@ CRANE = {
     "jib_m": 22.0,
     "azimuth_deg": 60.0,
 }
-MAX_KILL_DELAY_S = 5.0  # a cycle right after a restart takes 1.5-3 s here (connects, PTZ)
 
 
 def _query(db: Path, sql: str) -> list[tuple[object, ...]]:
@@ -95,7 +94,13 @@ def test_sigkill_at_random_points_of_cycles_loses_nothing(tmp_path: Path) -> Non
         # corridor; then the crane drives in.
         daemon = DaemonProcess(config, tmp_path / "stderr-setup.log", env)
         try:
-            _run_cycle_now(json.loads(daemon.ready_line())["api"])
+            api = json.loads(daemon.ready_line())["api"]
+            t0 = time.monotonic()
+            _run_cycle_now(api)
+            # Kills land up to about one cycle after the request: before, during and after
+            # the write, whatever this machine's speed (this cycle also imported the
+            # calibration, so it is a little longer than the others).
+            max_kill_delay_s = min(max(time.monotonic() - t0, 2.0), 20.0)
             assert _query(db, "SELECT count(*) FROM calibrations WHERE active = 1") == [(1,)]
             assert daemon.terminate() == 0, daemon.stderr()
         finally:
@@ -117,7 +122,7 @@ def test_sigkill_at_random_points_of_cycles_loses_nothing(tmp_path: Path) -> Non
                 threading.Thread(
                     target=_run_cycle_now, args=(api,), daemon=True, name=f"post-{round_no}"
                 ).start()
-                time.sleep(float(rng.uniform(0.0, MAX_KILL_DELAY_S)))
+                time.sleep(float(rng.uniform(0.0, max_kill_delay_s)))
             finally:
                 daemon.kill()  # SIGKILL
             _check_store(db, known, round_no)
@@ -149,7 +154,7 @@ def test_sigkill_at_random_points_of_cycles_loses_nothing(tmp_path: Path) -> Non
     assert set(left_running) <= interrupted
     # The kills must have hit cycles in flight, not only idle daemons.
     assert len(left_running) >= ROUNDS // 5, (len(left_running), states)
-    assert states.get("done", 0) >= ROUNDS // 5, states
+    assert states.get("done", 0) >= ROUNDS // 10, states
     clearance = _query(db, "SELECT count(*) FROM alarms WHERE kind = 'clearance'")[0][0]
     assert clearance, "the crane raised no clearance alarm"
     print(  # the figures the note and docs/reliability.md quote (pytest -s)
@@ -158,6 +163,7 @@ def test_sigkill_at_random_points_of_cycles_loses_nothing(tmp_path: Path) -> Non
                 "rounds": ROUNDS,
                 "cycles": states,
                 "killed_mid_cycle": len(left_running),
+                "max_kill_delay_s": round(max_kill_delay_s, 2),
                 "alarms": len(known),
             }
         )

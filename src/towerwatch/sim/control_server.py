@@ -14,9 +14,10 @@ import json
 import logging
 import threading
 from dataclasses import asdict
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import TYPE_CHECKING, Any
 
+from towerwatch.sim.http_server import QuietThreadingHTTPServer
 from towerwatch.sim.scene import Obstacle, build_dataclass
 
 if TYPE_CHECKING:
@@ -108,7 +109,7 @@ class _Handler(BaseHTTPRequestHandler):
             self._answer(404, {"error": f"no route {self.path}"})
 
 
-class _Server(ThreadingHTTPServer):
+class _Server(QuietThreadingHTTPServer):
     daemon_threads = True
 
     def __init__(self, addr: tuple[str, int], pair: SimulatedPair) -> None:

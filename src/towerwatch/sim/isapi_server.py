@@ -29,13 +29,14 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta, timezone
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import Any
 from urllib.parse import urlsplit
 from xml.sax.saxutils import escape
 
 from towerwatch.devices.base import PTZPosition
 from towerwatch.sim.faults import Faults
+from towerwatch.sim.http_server import QuietThreadingHTTPServer
 from towerwatch.sim.ptz_model import SimulatedPTZ
 
 logger = logging.getLogger(__name__)
@@ -225,7 +226,7 @@ class _Handler(BaseHTTPRequestHandler):
         logger.debug("%s: %s", self.server.isapi.name, format % args)
 
 
-class _HttpServer(ThreadingHTTPServer):
+class _HttpServer(QuietThreadingHTTPServer):
     """A threading HTTP server that knows its IsapiServer and its open connections."""
 
     daemon_threads = True

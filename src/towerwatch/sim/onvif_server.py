@@ -25,12 +25,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 
 from towerwatch.devices import onvif_spaces as spaces
 from towerwatch.devices.base import DeviceInfo
 from towerwatch.sim import onvif_templates as tpl
 from towerwatch.sim.faults import Faults
+from towerwatch.sim.http_server import QuietThreadingHTTPServer
 from towerwatch.sim.onvif_templates import DEVICE_NS as DEVICE_NS
 from towerwatch.sim.onvif_templates import DEVICE_PATH as DEVICE_PATH
 from towerwatch.sim.onvif_templates import MEDIA_NS as MEDIA_NS
@@ -446,7 +447,7 @@ def _check_profile(request: ET.Element) -> None:
         raise _sender(f"no profile {token!r}", "ter:InvalidArgVal", "ter:NoProfile")
 
 
-class _HTTPServer(ThreadingHTTPServer):
+class _HTTPServer(QuietThreadingHTTPServer):
     daemon_threads = True
 
     def __init__(self, address: tuple[str, int], handler: type, onvif: OnvifServer) -> None:
