@@ -50,6 +50,7 @@ BODIES: dict[str, Any] = {
     "ack": {"comment": "seen"},
     "flag": {"left": [800.0, 420.0]},
     "cycle": {"view": VIEW},
+    "markers": {"points": [{"id": "P1.1", "pole": "P1", "xyz": [0.0, 90.0, 1.0]}]},
 }
 
 ROUTES = [
@@ -66,6 +67,8 @@ ROUTES = [
     Route("GET", "/api/v1/calibrations", "viewer", 200),
     Route("GET", "/api/v1/calibrations/{calibration_id}", "viewer", 200),
     Route("POST", "/api/v1/admin/calibrations", "admin", 201, "survey"),
+    # 422: the fake daemon's striped frames hold no markers; the role check came first
+    Route("POST", "/api/v1/admin/calibrations/proposals", "admin", 422, "markers"),
     # force: the seeded world has an active clearance alarm in the view
     Route(
         "POST",
@@ -122,6 +125,8 @@ def _call(world: World, route: Route, headers: dict[str, str], survey: dict[str,
     body = (
         None if route.body is None else (survey if route.body == "survey" else BODIES[route.body])
     )
+    if route.body == "markers":  # the nominal cameras: the demo calibration
+        body = {**BODIES["markers"], "nominal": good_calibration_document(seed=6)}
     return world.client.request(route.method, path, json=body, headers=headers)
 
 

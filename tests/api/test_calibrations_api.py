@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,12 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api import create_app
+from towerwatch.formats.calibration_file import calibration_to_dict
+from towerwatch.geometry.calibration import StereoCalibration
+from towerwatch.geometry.camera import project
+from towerwatch.sim.observe import pole_markers, true_cameras
+from towerwatch.sim.render import Renderer
+from towerwatch.sim.scene import load_scene
 from towerwatch.storage.alarms import (
     ClearanceObservation,
     clearance_fingerprint,
@@ -435,3 +442,91 @@ def test_activation_over_an_active_clearance_alarm_needs_force(
         audit = s.scalars(select(Audit).where(Audit.action == "calibration.activate")).all()
         assert audit[-1].details["forced_over_alarms"] == 1  # type: ignore[index]
         assert "forced_over_alarms" not in audit[0].details  # type: ignore[operator]
+
+
+# -- proposals ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def demo_frames() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Rendered demo frames at the true cameras, the markers to find, nominal cameras off
+    by 0.2 deg and 2 % in focal (a PTZ reading and the focal of its zoom)."""
+    scene = load_scene("demo")
+    renderer = Renderer(scene)
+    cams = dict(zip(("left", "right"), true_cameras(scene), strict=True))
+    images = {
+        side: renderer.render(cam, np.random.default_rng(k))
+        for k, (side, cam) in enumerate(cams.items())
+    }
+    turn = cv2.Rodrigues(np.radians([0.2, -0.1, 0.05]).reshape(3, 1))[0]
+    nominal = {}
+    for side, cam in cams.items():
+        K = cam.K.copy()
+        K[0, 0] *= 1.02
+        K[1, 1] *= 1.02
+        nominal[side] = replace(cam, K=K).with_pose(turn @ cam.R, turn @ cam.t)
+    document = calibration_to_dict(
+        StereoCalibration(scene.image_size, nominal["left"], nominal["right"])
+    )
+    markers = {
+        "points": [
+            {"id": marker_id, "pole": pole, "xyz": [float(v) for v in X]}
+            for marker_id, pole, X in pole_markers(scene)
+        ]
+    }
+    return images, markers, document
+
+
+def test_a_proposal_finds_the_markers_in_the_cameras_frames(
+    client: TestClient,
+    tokens: dict[str, str],
+    monitor: FakeMonitor,
+    factory: sessionmaker[Session],
+    demo_frames,
+) -> None:
+    images, markers, nominal = demo_frames
+    monitor.images = {side: image.copy() for side, image in images.items()}
+    proposals = f"{UPLOAD}/proposals"
+    answer = client.post(
+        proposals, json={**markers, "nominal": nominal}, headers=auth(tokens["admin"])
+    )
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    n = len(markers["points"])
+    assert body["found"]["left"] >= 0.8 * n and body["found"]["right"] >= 0.8 * n, body["found"]
+    assert body["centroid_sigma_px"] < 0.2
+    survey = body["survey"]
+    scene = load_scene("demo")
+    truth = dict(zip(("left", "right"), true_cameras(scene), strict=True))
+    xyz = {p["id"]: np.array(p["xyz"]) for p in markers["points"]}
+    for point in survey["points"]:
+        for side in ("left", "right"):
+            if point[side] is not None:  # found: within a fraction of a pixel of the truth
+                true_uv = project(truth[side], xyz[point["id"]][None])[0]
+                assert np.hypot(*(np.array(point[side]) - true_uv)) < 0.5, point
+    unresolved = {(u["id"], u["side"]) for u in body["unresolved"]}
+    nulls = {(p["id"], s) for p in survey["points"] for s in ("left", "right") if p[s] is None}
+    assert unresolved == nulls  # every null is listed with its reason
+    # The reviewed survey uploads and calibrates; nothing was stored by the proposal itself.
+    uploaded = _upload(client, tokens, survey)
+    assert uploaded.status_code == 201, uploaded.text
+    with factory() as s:
+        audit = s.scalars(select(Audit).where(Audit.action == "calibration.propose")).all()
+        assert len(audit) == 1 and audit[0].who == "admin-key"
+    # Without nominal cameras and without an active calibration: 409 naming the problem.
+    refused = client.post(proposals, json=markers, headers=auth(tokens["admin"]))
+    assert refused.status_code == 409 and "nominal" in refused.json()["detail"]
+    assert client.post(proposals, json=markers, headers=auth(tokens["operator"])).status_code == 403
+
+
+def test_a_proposal_on_frames_without_markers_is_422_with_the_reason(
+    client: TestClient, tokens: dict[str, str], demo_frames
+) -> None:
+    _, markers, nominal = demo_frames  # the fake daemon's striped frames show no poles
+    answer = client.post(
+        f"{UPLOAD}/proposals", json={**markers, "nominal": nominal}, headers=auth(tokens["admin"])
+    )
+    assert answer.status_code == 422, answer.text
+    assert "line up" in answer.json()["detail"][0]["msg"]
+    bad = client.post(f"{UPLOAD}/proposals", json={"points": []}, headers=auth(tokens["admin"]))
+    assert bad.status_code == 422 and "markers" in bad.json()["detail"][0]["msg"]

@@ -1,15 +1,17 @@
 """Recalibration as the admin API does it: upload a survey, then activate with fresh references.
 
-Upload: parse and calibrate the survey (CPU work, seconds at most), store the calibration
-document inactive. Activate: the daemon captures the frames and PTZ poses of both cameras
-where they stand, the frames become PNG files under data_dir, the calibration becomes the
-view's active one, and the daemon drops its cached copy. A failure at any step leaves the
-previously active calibration active.
+Propose (optional): the cameras' current frames, their pole markers found and associated
+with the surveyed ids, answered as a survey to review. Upload: parse and calibrate the
+survey (CPU work, seconds at most), store the calibration document inactive. Activate: the
+daemon captures the frames and PTZ poses of both cameras where they stand, the frames become
+PNG files under data_dir, the calibration becomes the view's active one, and the daemon
+drops its cached copy. A failure at any step leaves the previously active calibration active.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -22,19 +24,23 @@ from sqlalchemy.orm import Session
 from towerwatch.fileio import write_atomic
 from towerwatch.formats.calibration_file import calibration_from_dict, calibration_to_dict
 from towerwatch.formats.survey_file import survey_from_dict
+from towerwatch.formats.survey_proposal import points_from_markers, survey_document
 from towerwatch.geometry.calibrate import CalibrateOptions, Method, calibrate_survey
 from towerwatch.geometry.calibration import StereoCalibration
-from towerwatch.geometry.errors import GeometryError, one_line
+from towerwatch.geometry.errors import GeometryError, InputError, one_line
 from towerwatch.monitoring.service import MonitorError, MonitorService, ReferenceCapture
 from towerwatch.storage.alarms import open_clearance_positions
+from towerwatch.storage.audit import record_audit
 from towerwatch.storage.calibrations import (
     CalibrationNotFound,
     activate_calibration,
     add_calibration,
+    get_active_calibration,
     get_calibration,
     reference_path,
 )
 from towerwatch.storage.models import Calibration, utcnow
+from towerwatch.vision.markers import propose_survey
 
 logger = logging.getLogger(__name__)
 
@@ -202,3 +208,83 @@ def activate_with_references(
         )
     logger.info("view %s: calibration %d active, references in %s", view, calibration_id, paths)
     return activated
+
+
+class ProposalRefused(ValueError):
+    """The markers could not be found or associated with confidence; the message says why."""
+
+
+class NoNominalCameras(LookupError):
+    """A proposal needs approximate cameras: given in the request, or the active calibration."""
+
+
+def propose_from_cameras(
+    session: Session,
+    monitor: MonitorService,
+    view: str,
+    markers: Any,
+    nominal_document: Any | None,
+    who: str,
+) -> dict[str, Any]:
+    """The cameras' current frames, their pole markers found and associated with the surveyed
+    ids: a survey for staff to review and upload (nothing is stored but an audit row).
+
+    Nominal cameras: `nominal_document` (towerwatch.calibration/1 in GCS) or else the view's
+    active calibration. Raises NoNominalCameras, ProposalRefused, and the monitor's
+    UnknownView / CycleBusy / CaptureFailed.
+    """
+    try:
+        points, given = points_from_markers(markers)
+    except InputError as exc:
+        raise ProposalRefused(f"markers: {exc}") from None
+    if nominal_document is None:
+        active = get_active_calibration(session, view)
+        if active is None:
+            raise NoNominalCameras(
+                f"view {view} has no active calibration: give the cameras' approximate "
+                "calibration as 'nominal'"
+            )
+        nominal_document = active.document
+    try:
+        nominal = calibration_from_dict(nominal_document)
+    except GeometryError as exc:
+        raise ProposalRefused(f"nominal: {one_line(str(exc))}") from None
+    if nominal.frame != "gcs":
+        raise ProposalRefused("nominal: the cameras must be in GCS, not the left camera's frame")
+    session.commit()  # hold no database lock while the cameras deliver and markers are found
+    capture = monitor.capture_reference(view)
+    try:
+        result = propose_survey(
+            capture.images["left"],
+            capture.images["right"],
+            points,
+            nominal.left,
+            nominal.right,
+            nominal.image_size,
+        )
+    except InputError as exc:  # blank frames, wrong size, markers that do not line up
+        raise ProposalRefused(one_line(str(exc))) from None
+    if given is not None and given.intrinsics:
+        result = replace(result, survey=replace(result.survey, intrinsics=given.intrinsics))
+    document = survey_document(
+        result,
+        {"left": "live capture", "right": "live capture"},
+        "POST /admin/calibrations/proposals",
+    )
+    found = {side: a.found() for side, a in result.associations.items()}
+    record_audit(
+        session,
+        who,
+        "calibration.propose",
+        f"view:{view}",
+        {"found": found, "unresolved": len(result.unresolved), "ptz_poses": capture.ptz_poses},
+    )
+    logger.info("view %s: survey proposed for %s: found %s", view, who, found)
+    return {
+        "view": view,
+        "found": found,
+        "unresolved": document["unresolved"],
+        "centroid_sigma_px": result.centroid_sigma_px,
+        "ptz_poses": capture.ptz_poses,
+        "survey": document,
+    }

@@ -2,8 +2,8 @@
 
 It starts the simulated pair, writes the demo's tower config to DIR/towerwatch.toml, starts
 the daemon on it (SQLite under DIR, the API on 127.0.0.1:N), makes one API key per role,
-calibrates the view from the scene's pole survey through the admin API (upload, then
-activate), prints the ready line of CONTRACTS.md, and after a short delay drives the crane into
+calibrates the view through the admin API as staff do (the daemon proposes the survey from
+the pole markers it finds in the cameras' frames; upload; activate), prints the ready line of CONTRACTS.md, and after a short delay drives the crane into
 the corridor. It runs until SIGTERM or SIGINT.
 """
 
@@ -20,11 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import requests
 
 from towerwatch.fileio import write_atomic
-from towerwatch.formats.survey_file import survey_to_dict
 from towerwatch.geometry.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -73,6 +71,25 @@ def _settle_heads(pair: Any) -> None:
         time.sleep(0.05)
 
 
+def _propose_through_api(
+    api: str, admin_key: str, view: str, markers: dict[str, Any], nominal: dict[str, Any]
+) -> dict[str, Any]:
+    """The survey the daemon proposes from the cameras' frames (markers found automatically)."""
+    r = requests.post(
+        f"{api}/api/v1/admin/calibrations/proposals",
+        params={"view": view},
+        json={**markers, "nominal": nominal},
+        headers={"Authorization": f"Bearer {admin_key}"},
+        timeout=120,
+    )
+    if r.status_code != 200:
+        raise RuntimeError(f"survey proposal answered {r.status_code}: {r.text[:300]}")
+    body: dict[str, Any] = r.json()
+    logger.info("demo: markers found %s, %d unresolved", body["found"], len(body["unresolved"]))
+    survey: dict[str, Any] = body["survey"]
+    return survey
+
+
 def _calibrate_through_api(api: str, admin_key: str, view: str, survey: dict[str, Any]) -> int:
     """Upload the survey and activate the calibration, as staff do; the calibration id."""
     headers = {"Authorization": f"Bearer {admin_key}"}
@@ -117,7 +134,7 @@ def run(args: argparse.Namespace) -> None:
         DEMO_VIEW,
         CraneDrive,
         demo_config,
-        survey_where_heads_stand,
+        survey_request,
         to_toml,
     )
     from towerwatch.sim.scene import load_scene
@@ -157,8 +174,12 @@ def run(args: argparse.Namespace) -> None:
         assert config.storage.database_url is not None
         keys = _make_keys(config.storage.database_url)
         _settle_heads(pair)
-        survey = survey_where_heads_stand(pair, np.random.default_rng(args.seed))
-        cal_id = _calibrate_through_api(api, keys["admin"], DEMO_VIEW, survey_to_dict(survey))
+        # As staff do: the daemon finds the surveyed pole markers in the frames where the
+        # heads stand (nominal cameras from the PTZ reading and the zoom's focal length),
+        # the proposed survey is uploaded and calibrated, then activated.
+        markers, nominal = survey_request(pair)
+        survey = _propose_through_api(api, keys["admin"], DEMO_VIEW, markers, nominal)
+        cal_id = _calibrate_through_api(api, keys["admin"], DEMO_VIEW, survey)
         logger.info("demo: view %s calibrated (calibration %d)", DEMO_VIEW, cal_id)
         sys.stdout.write(json.dumps({"api": api, "keys": keys}) + "\n")
         sys.stdout.flush()

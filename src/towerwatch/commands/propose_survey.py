@@ -22,11 +22,9 @@ from numpy.typing import NDArray
 
 from towerwatch.fileio import read_json, write_json_atomic
 from towerwatch.formats.calibration_file import calibration_from_dict
-from towerwatch.formats.survey_file import SURVEY_FORMAT, survey_from_dict, survey_to_dict
-from towerwatch.formats.values import parse_vector
+from towerwatch.formats.survey_proposal import points_from_markers, survey_document
 from towerwatch.geometry.errors import InputError
-from towerwatch.geometry.survey import Survey, SurveyPoint
-from towerwatch.vision.markers import MarkerParams, ProposedSurvey, propose_survey
+from towerwatch.vision.markers import MarkerParams, propose_survey
 
 
 def _positive(text: str) -> float:
@@ -80,31 +78,6 @@ def register(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-def _points_from_doc(doc: Any) -> tuple[list[SurveyPoint], Survey | None]:
-    """The surveyed markers of MARKERS.json (and the survey, when it is a survey file)."""
-    if isinstance(doc, dict) and doc.get("format") == SURVEY_FORMAT:
-        survey = survey_from_dict(doc)
-        pts = [replace(p, uv_left=None, uv_right=None) for p in survey.points]
-        return pts, survey
-    if not isinstance(doc, dict) or not isinstance(doc.get("points"), list) or not doc["points"]:
-        raise InputError(
-            'markers file: expected {"points": [{"id", "pole", "xyz"}, ...]} or a '
-            f"{SURVEY_FORMAT} file"
-        )
-    pts = []
-    for n, p in enumerate(doc["points"]):
-        if not isinstance(p, dict) or not isinstance(p.get("id"), str) or not p["id"]:
-            raise InputError(f"markers.points[{n}]: every point needs a string 'id'")
-        pid = p["id"]
-        xyz = parse_vector(p.get("xyz"), 3, f"point {pid} xyz")
-        assert xyz is not None
-        pole = p.get("pole")
-        if pole is not None and not isinstance(pole, str):
-            raise InputError(f"point {pid}: 'pole' must be a string")
-        pts.append(SurveyPoint(pid, (xyz[0], xyz[1], xyz[2]), None, None, pole))
-    return pts, None
-
-
 def _read_image(path: str, side: str) -> NDArray[np.uint8]:
     """An image file as BGR; InputError naming it when missing or not an image."""
     p = Path(path)
@@ -120,34 +93,9 @@ def _read_image(path: str, side: str) -> NDArray[np.uint8]:
     return np.asarray(img, dtype=np.uint8)
 
 
-def survey_document(result: ProposedSurvey, images: dict[str, str]) -> dict[str, Any]:
-    """The survey file of a proposal: the contract's fields plus what staff need to review."""
-    doc = survey_to_dict(result.survey)
-    sig = {side: {m.id: m.sigma_px for m in a.matches} for side, a in result.associations.items()}
-    for point in doc["points"]:
-        point["sigma_px"] = {side: sig[side].get(point["id"]) for side in ("left", "right")}
-    doc["unresolved"] = [
-        {"id": u.id, "side": u.side, "reason": u.reason} for u in result.unresolved
-    ]
-    doc["proposed_by"] = {
-        "command": "towerwatch propose-survey",
-        "images": images,
-        "centroid_sigma_px": result.centroid_sigma_px,
-        "nominal_correction": {
-            side: {
-                "rotation_deg": a.rotation_deg,
-                "focal_scale": a.focal_scale,
-                "residual_rms_px": a.residual_rms_px,
-            }
-            for side, a in result.associations.items()
-        },
-    }
-    return doc
-
-
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Read everything, find and associate the markers, write the survey, answer a summary."""
-    points, given = _points_from_doc(read_json(args.markers, "markers"))
+    points, given = points_from_markers(read_json(args.markers, "markers"))
     nominal = calibration_from_dict(read_json(args.nominal, "nominal calibration"))
     if nominal.frame != "gcs":
         raise InputError(

@@ -18,6 +18,8 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from towerwatch.formats.calibration_file import calibration_to_dict
+from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera, depth_m, project
 from towerwatch.geometry.survey import Survey, SurveyPoint
 from towerwatch.sim.cameras import SimulatedPair
@@ -137,6 +139,21 @@ def survey_where_heads_stand(
     """
     cams = {side: camera_at(cam.spec, cam.ptz.position()) for side, cam in pair.cameras.items()}
     return survey_seen_by(pair.scene, cams["left"], cams["right"], rng, sigma_px)
+
+
+def survey_request(pair: SimulatedPair) -> tuple[dict[str, Any], dict[str, Any]]:
+    """What staff send to propose a survey: the surveyed markers (no pixels), and the nominal
+    cameras (the PTZ reading with the focal length of its zoom) as a calibration document."""
+    scene = pair.scene
+    cams = {side: camera_at(cam.spec, cam.ptz.position()) for side, cam in pair.cameras.items()}
+    markers = {
+        "points": [
+            {"id": marker_id, "pole": pole, "xyz": [float(v) for v in X]}
+            for marker_id, pole, X in pole_markers(scene)
+        ]
+    }
+    nominal = calibration_to_dict(StereoCalibration(scene.image_size, cams["left"], cams["right"]))
+    return markers, nominal
 
 
 def survey_seen_by(

@@ -20,9 +20,12 @@ from towerwatch.api.recalibration import (
     ActivationFailed,
     CalibrationUnusable,
     CorridorNotClear,
+    NoNominalCameras,
+    ProposalRefused,
     SurveyRejected,
     activate_with_references,
     calibrate_upload,
+    propose_from_cameras,
     store_upload,
 )
 from towerwatch.api.schemas import (
@@ -126,6 +129,56 @@ def upload_calibration_route(
         raise input_error(("body",), str(exc)) from exc
     row = store_upload(session, target_view, cal, who=key.name, at=utcnow())
     return CalibrationUploaded.from_row(row)
+
+
+PROPOSAL_BODY = Body(
+    description='The surveyed markers to look for, {"points": [{"id", "pole", "xyz"}]} (or a '
+    'survey file, whose pixels are ignored), and optionally "nominal": the cameras\' '
+    "approximate calibration (towerwatch.calibration/1, GCS); without it the view's active "
+    "calibration is the nominal.",
+    examples=[{"points": [{"id": "P11.1", "pole": "P11", "xyz": [-10.0, 75.0, 1.0]}]}],
+)
+
+
+@router.post(
+    "/calibrations/proposals",
+    summary="Find the surveyed pole markers in the cameras' current frames (a survey to review)",
+    responses={
+        404: {"description": "no view has this name"},
+        409: {"description": "the view is busy, or there are no nominal cameras"},
+        422: {"description": "the markers cannot be found or associated; detail says why"},
+        **_NO_DAEMON,
+    },
+)
+def propose_survey_route(
+    key: AdminKey,
+    session: SessionDep,
+    monitor: MonitorDep,
+    body: Annotated[dict[str, Any], PROPOSAL_BODY],
+    view: Annotated[
+        str | None,
+        Query(pattern=VIEW_NAME_PATTERN, description="required unless the daemon has one view"),
+    ] = None,
+) -> dict[str, Any]:
+    """The frames where the domes stand (they are not moved), their markers found with
+    subpixel centres and associated with the surveyed ids; markers it cannot tell apart are
+    `null` and listed in `unresolved` with the reason. Nothing is stored: review the survey,
+    then upload it with POST /admin/calibrations. Audited as "calibration.propose"."""
+    target_view = _upload_view(view, monitor)
+    nominal = body.get("nominal")
+    markers = {k: v for k, v in body.items() if k != "nominal"}
+    try:
+        return propose_from_cameras(session, monitor, target_view, markers, nominal, key.name)
+    except ProposalRefused as exc:
+        raise input_error(("body",), str(exc)) from exc
+    except NoNominalCameras as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except UnknownView as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {target_view}") from exc
+    except CycleBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+    except (CaptureFailed, MonitorError) as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
 
 
 @router.post(
