@@ -43,7 +43,13 @@ from towerwatch.devices.isapi import IsapiCamera
 from towerwatch.devices.onvif import OnvifPTZCamera
 from towerwatch.geometry.errors import InputError
 from towerwatch.monitoring.baseline import BaselineDetector
-from towerwatch.monitoring.runtime import Monitor, read_calibration_file
+from towerwatch.monitoring.runtime import (
+    DetectorFactory,
+    Monitor,
+    config_conductors,
+    read_calibration_file,
+)
+from towerwatch.monitoring.stereo_detector import StereoDetector
 from towerwatch.scheduling.jobs import build_scheduler, next_runs, retention_job
 from towerwatch.sdnotify import Notifier, watchdog_interval_s
 from towerwatch.storage import migrate
@@ -58,6 +64,17 @@ from towerwatch.storage.spool import Spool
 logger = logging.getLogger(__name__)
 
 SPOOL_DIR = "spool"  # under data_dir: cycle reports queued while the database is away
+
+
+def detector_factories(cfg: TowerConfig) -> tuple[DetectorFactory, ...]:
+    """One factory per configured detector (`detectors` in the config)."""
+    conductors = config_conductors(cfg)
+    makers: dict[str, DetectorFactory] = {
+        "stereo": lambda: StereoDetector(conductors),
+        "baseline": BaselineDetector,
+    }
+    return tuple(makers[name] for name in cfg.detectors)
+
 
 SIDES = ("left", "right")
 CURSOR_KEY_FILE = "cursor.key"
@@ -450,7 +467,7 @@ class Daemon:
             self.session_factory,
             self.cameras,
             readers,
-            detector_factories=(BaselineDetector,),
+            detector_factories=detector_factories(cfg),
             shutdown=self.shutdown,
             store=self.store,
         )

@@ -116,20 +116,43 @@ def test_ready_line_names_the_api_and_one_key_per_role(demo: Demo) -> None:
     assert len(active) == 1 and active[0]["view"] == "span-ahead"  # calibrated via the admin API
 
 
+def _on_the_crane(alarm: dict[str, Any]) -> bool:
+    x, y, _ = alarm["position_gcs"]
+    return -35.0 < x < 0.0 and 230.0 < y < 275.0  # mast at (-24, 250), jib tip near (-5, 261)
+
+
+def _on_a_scene_object(alarm: dict[str, Any]) -> bool:
+    """Whether an alarm's point lies on one of the demo scene's standing objects (no ghost)."""
+    x, y, _ = alarm["position_gcs"]
+    scene = load_scene("demo")
+    for o in scene.obstacles:
+        reach = 0.5 * max(o.width_m, o.length_m) + 4.0  # the object's size plus range noise
+        if np.hypot(x - o.foot_gcs[0], y - o.foot_gcs[1]) <= reach:
+            return True
+    # the demo leaves its calibration and check poles standing (4 m, in the corridor)
+    poles = [(px, py) for px in scene.poles.x_m for py in scene.poles.y_m]
+    poles += [c.foot_gcs[:2] for c in scene.check_poles]
+    return any(np.hypot(x - px, y - py) <= 3.0 for px, py in poles)
+
+
 def test_the_crane_raises_a_clearance_alarm_within_two_minutes(demo: Demo) -> None:
-    def clearance_alarms() -> list[dict[str, Any]]:
+    def crane_alarms() -> list[dict[str, Any]]:
         r = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
         assert r.status_code == 200
         items: list[dict[str, Any]] = r.json()["items"]
-        return items
+        return [a for a in items if _on_the_crane(a)]
 
-    alarms = _wait_for(clearance_alarms, ALARM_DEADLINE_S, "no clearance alarm")
+    alarms = _wait_for(crane_alarms, ALARM_DEADLINE_S, "no clearance alarm on the crane")
     alarm = alarms[0]
     assert alarm["view"] == "span-ahead"
     assert alarm["conductor"] == "A"  # the crane stands beside phase A
-    x, y, _ = alarm["position_gcs"]
-    assert -35.0 < x < -5.0 and 230.0 < y < 275.0, alarm["position_gcs"]  # on the crane
     assert alarm["clearance_m"] < 15.0  # inside the 220 kV protection zone
+    # The stereo detector also reports what stands in the protection zone all along (tree T3
+    # 6.6 m under phase C, the truck under phase A: notices), and no ghost: every open
+    # clearance alarm is on the crane or on one of the scene's objects.
+    everything = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
+    for other in everything.json()["items"]:
+        assert _on_the_crane(other) or _on_a_scene_object(other), (other["position_gcs"], other)
     snap = demo.get("viewer", f"/api/v1/alarms/{alarm['id']}/snapshot")
     assert snap.status_code == 200 and snap.headers["content-type"] == "image/jpeg"
     assert snap.content[:2] == b"\xff\xd8"
@@ -198,27 +221,38 @@ def test_the_alarm_resolves_after_the_crane_leaves(demo: Demo) -> None:
 
     def resolved() -> bool:
         r = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
-        return r.status_code == 200 and r.json()["items"] == []
+        return r.status_code == 200 and not any(_on_the_crane(a) for a in r.json()["items"])
 
-    _wait_for(resolved, 6 * CYCLE_INTERVAL_S + 30.0, "the clearance alarm did not resolve")
+    _wait_for(resolved, 6 * CYCLE_INTERVAL_S + 30.0, "the crane's alarm did not resolve")
     gone = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="resolved").json()
-    assert gone["items"] and all(a["resolved_at"] for a in gone["items"])
+    crane = [a for a in gone["items"] if _on_the_crane(a)]
+    assert crane and all(a["resolved_at"] for a in crane)
 
 
-def test_recalibrating_on_the_clear_corridor_switches_the_running_daemon(demo: Demo) -> None:
+def test_recalibrating_over_standing_alarms_needs_force_and_keeps_seeing_them(
+    demo: Demo,
+) -> None:
     old = _active_calibration(demo)
     new = _upload_fresh_survey(demo)
-    forbidden = demo.post("operator", f"/api/v1/admin/calibrations/{new}/activate", None)
-    assert forbidden.status_code == 403
-    activated = demo.post("admin", f"/api/v1/admin/calibrations/{new}/activate", None)
+    path = f"/api/v1/admin/calibrations/{new}/activate"
+    assert demo.post("operator", path, None).status_code == 403
+    # The notices of the objects standing in the zone stay open: activating needs force ...
+    assert demo.post("admin", path, None).status_code == 409
+    activated = demo.post("admin", path, None, force="true")
     assert activated.status_code == 200, activated.text
     assert _active_calibration(demo) == new != old
     cycle = demo.post("admin", "/api/v1/admin/cycles", {"view": VIEW})
     assert cycle.status_code == 200, cycle.text
     body = cycle.json()
     assert body["calibration_id"] == new
-    assert body["outcome"] == "clear", body  # measured with the new calibration, no fault
     assert body["registration_residual_px"] < 0.5
+    # ... and the stereo detector, which learns the ground and not the objects from the new
+    # reference frames, still sees them; the crane is gone.
+    assert body["outcome"] == "alarm", body
+    still = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active").json()
+    assert still["items"], still
+    for alarm in still["items"]:
+        assert _on_a_scene_object(alarm) and not _on_the_crane(alarm), alarm
 
 
 def test_sigterm_stops_cleanly(demo: Demo) -> None:

@@ -502,6 +502,9 @@ class ApiConfig(_Model):
 # ---------------------------------------------------------------- the tower
 
 
+DetectorName = Literal["stereo", "baseline"]
+
+
 class TowerConfig(_Model):
     """Everything one tower's daemon needs. Built by `towerwatch.config.load_config`."""
 
@@ -527,6 +530,14 @@ class TowerConfig(_Model):
         default_factory=StorageConfig, description="Database and retention."
     )
     api: ApiConfig = Field(default_factory=ApiConfig, description="REST API.")
+    detectors: list[DetectorName] = Field(
+        default_factory=lambda: list[DetectorName](["stereo"]),
+        min_length=1,
+        max_length=2,
+        description="Automatic detectors run every cycle besides flagged points: 'stereo' "
+        "(dense stereo above the learned ground, the default) and/or 'baseline' (change "
+        "against the reference frames).",
+    )
 
     @model_validator(mode="before")
     @classmethod

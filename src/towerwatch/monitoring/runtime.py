@@ -81,7 +81,12 @@ STILL_EPS_DEG = 0.1  # a pose that changed more than this during a capture: the 
 STILL_EPS_ZOOM = 0.1
 IMPORT_SETTLE_S = 2.0  # a preset with no reported pose: still this long counts as arrived
 
-DetectorFactory = Callable[[], Detector]
+DetectorFactory = Callable[[], Detector]  # called once per view: detectors keep view state
+
+
+def config_conductors(config: TowerConfig) -> tuple[Catenary, ...]:
+    """The span's conductors as catenaries (GCS)."""
+    return tuple(Catenary.from_sag(c.name, c.A_gcs, c.B_gcs, c.sag_m) for c in config.conductors)
 
 
 @dataclass(frozen=True)
@@ -177,9 +182,7 @@ class Monitor:
             )
             params = CycleParams(move_timeout_s=move_timeout_s)
         self.params = params
-        conductors = tuple(
-            Catenary.from_sag(c.name, c.A_gcs, c.B_gcs, c.sag_m) for c in config.conductors
-        )
+        conductors = config_conductors(config)
         self._views: dict[str, _ViewState] = {}
         for view in config.views:
             flagged = FlaggedPoints(view.name)
