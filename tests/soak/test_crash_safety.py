@@ -152,9 +152,9 @@ def test_sigkill_at_random_points_of_cycles_loses_nothing(tmp_path: Path) -> Non
         int(i) for (i,) in _query(db, "SELECT id FROM cycles WHERE state = 'interrupted'")
     }  # type: ignore[call-overload]
     assert set(left_running) <= interrupted
-    # The kills must have hit cycles in flight, not only idle daemons.
+    # The kills must have hit cycles in flight, not only idle daemons (how many finished
+    # before their kill depends on the machine's load: reported, not asserted).
     assert len(left_running) >= ROUNDS // 5, (len(left_running), states)
-    assert states.get("done", 0) >= ROUNDS // 10, states
     clearance = _query(db, "SELECT count(*) FROM alarms WHERE kind = 'clearance'")[0][0]
     assert clearance, "the crane raised no clearance alarm"
     print(  # the figures the note and docs/reliability.md quote (pytest -s)

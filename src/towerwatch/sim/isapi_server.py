@@ -23,6 +23,7 @@ import math
 import re
 import secrets
 import socket
+import sys
 import threading
 import time
 import xml.etree.ElementTree as ET
@@ -259,7 +260,10 @@ class _HttpServer(QuietThreadingHTTPServer):
             except OSError:
                 pass  # already closed by the peer
 
-    def handle_error(self, _request: Any, client_address: Any) -> None:
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        if isinstance(sys.exc_info()[1], ConnectionError | TimeoutError):
+            super().handle_error(request, client_address)  # a client that hung up: one line
+            return
         logger.exception("%s: error serving %s", self.isapi.name, client_address)
 
 
