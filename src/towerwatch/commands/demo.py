@@ -3,8 +3,9 @@
 It starts the simulated pair, writes the demo's tower config to DIR/towerwatch.toml, starts
 the daemon on it (SQLite under DIR, the API on 127.0.0.1:N), makes one API key per role,
 calibrates the view through the admin API as staff do (the daemon proposes the survey from
-the pole markers it finds in the cameras' frames; upload; activate), prints the ready line of CONTRACTS.md, and after a short delay drives the crane into
-the corridor. It runs until SIGTERM or SIGINT.
+the pole markers it finds in the cameras' frames; upload; activate), prints the ready line
+of CONTRACTS.md, and after a short delay drives the crane into the corridor. It runs until
+SIGTERM or SIGINT.
 """
 
 from __future__ import annotations
