@@ -314,6 +314,22 @@ def test_a_refused_point_of_a_group_holds_the_group_fingerprint(t220: Thresholds
     assert [r.fingerprint for r in result.refusals] == [result.decisions[0].fingerprint]
 
 
+def test_a_group_stays_on_its_open_alarm_when_only_a_refused_member_is_near_it(
+    t220: ThresholdsConfig,
+) -> None:
+    # Cycle 1 stored the jib tip; in cycle 2 the tip's measurement is refused and the group's
+    # other point lies metres away. The group is still that alarm's object: it must refresh
+    # the alarm, not open a second one beside it.
+    known = {"v:clearance:-3:125": (-6.0, 250.0)}
+    tip = replace(obj(clr(distance=3.0, sd=5.0), xy=(-6.2, 250.1)), group="g")
+    mast = replace(obj(clr(distance=6.0), xy=(-12.0, 258.0)), group="g")
+    for order in ([tip, mast], [mast, tip]):
+        result = evaluate_cycle("v", order, t220, known=known)
+        (decision,) = result.decisions
+        assert decision.fingerprint == "v:clearance:-3:125" and decision.clearance_m == 6.0
+        assert [r.fingerprint for r in result.refusals] == ["v:clearance:-3:125"]
+
+
 # ---------------------------------------------------------------- storage mapping
 
 

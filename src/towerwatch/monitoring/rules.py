@@ -351,7 +351,8 @@ def _group_fingerprints(
     """One fingerprint per group: an open alarm a member snapped to, else its worst member's.
 
     The alarm stores its worst point, so next cycle the worst member snaps back to it even
-    when the group's other points (or their order) change.
+    when the group's other points (or their order) change. A refused member that snapped
+    still keeps the group on that alarm: the object is the same, only that point is doubtful.
     """
     chosen: dict[str, str] = {}
     for group in {o.group for o in objects if o.group is not None}:
@@ -361,12 +362,12 @@ def _group_fingerprints(
             continue
         decisions = [v for v in with_fp if isinstance(v, Decision)]
         snapped = [v for v in decisions if v.fingerprint in known]
-        pool = snapped or decisions
-        if pool:
-            best = min(pool, key=lambda d: d.conservative_clearance_m)
+        snapped_refusals = [v for v in with_fp if v.fingerprint in known]
+        if snapped or (decisions and not snapped_refusals):
+            best = min(snapped or decisions, key=lambda d: d.conservative_clearance_m)
             chosen[group] = best.fingerprint
-        else:  # only refusals: hold the first one's place
-            fingerprint = with_fp[0].fingerprint
+        else:  # an open alarm only a refusal reached, or only refusals: hold that place
+            fingerprint = (snapped_refusals or with_fp)[0].fingerprint
             assert fingerprint is not None
             chosen[group] = fingerprint
     return [
