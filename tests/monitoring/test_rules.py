@@ -330,6 +330,29 @@ def test_a_group_stays_on_its_open_alarm_when_only_a_refused_member_is_near_it(
         assert [r.fingerprint for r in result.refusals] == ["v:clearance:-3:125"]
 
 
+def test_a_far_point_scattering_in_depth_keeps_its_open_alarm(t220: ThresholdsConfig) -> None:
+    # Measured by the soak (seed 5): a crane jib tip ~280 m out, seen at the same pixel every
+    # cycle, its GCS y scattering with sigma_y 6.5 m. The open alarm had kept y = 281.68; a
+    # later cycle saw the tip at y = 279.52, 2.2 m off, beyond the fixed 1.5 m snap radius.
+    known = {"span1:clearance:-2:140": (-3.343, 281.683)}
+    cov = np.diag([0.082, 6.486, 0.176]) ** 2
+    tip = obj(clr(distance=3.9), xy=(-3.325, 279.516), cov=cov, height=20.12)
+    (decision,) = evaluate_cycle("span1", [tip], t220, known=known).alarming
+    assert decision.fingerprint == "span1:clearance:-2:140"
+    # The same offset across the line of sight (x, sigma 0.08 m) is another object.
+    beside = obj(clr(distance=3.9), xy=(-1.143, 281.683), cov=cov, height=20.12)
+    (other,) = evaluate_cycle("span1", [beside], t220, known=known).alarming
+    assert other.fingerprint != "span1:clearance:-2:140"
+    # And a huge sigma snaps no farther than snap_max_m.
+    vague = obj(clr(distance=3.9), xy=(-3.343, 251.0), cov=np.diag([0.01, 1e4, 0.01]))
+    (alone,) = evaluate_cycle("span1", [vague], t220, known=known).alarming
+    assert alone.fingerprint != "span1:clearance:-2:140"
+    # Without a usable covariance the fixed radius alone applies.
+    assert assign_fingerprint("span1", -3.325, 279.516, known, cov_xy_m2=[[1.0]]) != (
+        "span1:clearance:-2:140"
+    )
+
+
 # ---------------------------------------------------------------- storage mapping
 
 

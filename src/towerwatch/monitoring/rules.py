@@ -25,9 +25,12 @@ reported, never an alarm. Its fingerprint is still "held" so that an untrustwort
 counts towards resolving an open alarm at that place.
 
 Fingerprints: `clearance_fingerprint` (view + GCS ground cell of `cell_m`) with hysteresis: a
-point within `snap_radius_m` of an already open alarm of the view (positions passed in as
-`known`), or of a point placed earlier in the same cycle, takes that fingerprint, so
-measurement noise near a cell border does not split one object into two alarms. Points of one
+point near an already open alarm of the view (positions passed in as `known`), or near a point
+placed earlier in the same cycle, takes that fingerprint, so measurement noise does not split
+one object into two alarms. "Near" is within `snap_radius_m`, or within `snap_sigmas` of the
+point's own ground covariance (capped at `snap_max_m`): a far point's depth scatters by metres
+(the soak saw a crane jib 300 m out with sigma_y 6.5 m), and a fixed radius let it open a
+second alarm while the first resolved under a standing crane. Points of one
 `group` (one object, as its detector saw it) all take the fingerprint of the group's first
 point.
 
@@ -74,6 +77,8 @@ class RuleParams:
     max_sigma_m: float = 1.0  # a clearance sigma above this: "cannot measure"
     cell_m: float = 2.0  # fingerprint ground cell
     snap_radius_m: float = 1.5  # hysteresis: reuse an open alarm's fingerprint within this
+    snap_sigmas: float = 3.0  # ... or within this many of the point's ground sigmas
+    snap_max_m: float = 20.0  # ... but never farther than this
     vertical_corridor_m: float = 3.0  # vertical limits apply within this horizontal offset
     below_ground_m: float = 1.0  # a top point lower than this below ground is refused
 
@@ -83,6 +88,8 @@ class RuleParams:
             "max_sigma_m": self.max_sigma_m > 0.0,
             "cell_m": self.cell_m > 0.0,
             "snap_radius_m": self.snap_radius_m >= 0.0,
+            "snap_sigmas": self.snap_sigmas >= 0.0,
+            "snap_max_m": self.snap_max_m >= self.snap_radius_m,
             "vertical_corridor_m": self.vertical_corridor_m >= 0.0,
             "below_ground_m": self.below_ground_m >= 0.0,
         }
@@ -243,28 +250,63 @@ def conservative_severity(
     return _SEVERITY_BY_NAME[level]
 
 
+def _ground_sigmas(d_xy: np.ndarray, cov_xy: np.ndarray | None) -> float:
+    """How many sigmas of `cov_xy` (2x2, m^2) the ground offset `d_xy` is; inf if unknown."""
+    if cov_xy is None:
+        return math.inf
+    try:
+        solved = np.linalg.solve(cov_xy, d_xy)
+    except np.linalg.LinAlgError:
+        return math.inf
+    m2 = float(d_xy @ solved)
+    return math.sqrt(m2) if math.isfinite(m2) and m2 >= 0.0 else math.inf
+
+
 def assign_fingerprint(
     view: str,
     x_gcs: float,
     y_gcs: float,
     known: Mapping[str, tuple[float, float]] | None = None,
     params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+    cov_xy_m2: ArrayLike | None = None,
 ) -> str:
-    """Fingerprint of a ground position: the nearest known one within snap radius, else its cell.
+    """Fingerprint of a ground position: the nearest known one it may be, else its cell.
+
+    A known position is one it may be when it lies within `snap_radius_m`, or within
+    `snap_sigmas` of the point's ground covariance `cov_xy_m2` (2x2) and `snap_max_m`.
 
     >>> assign_fingerprint("v", 4.1, 1.0)
     'v:clearance:2:0'
     >>> assign_fingerprint("v", 4.1, 1.0, known={"v:clearance:1:0": (3.9, 1.0)})
     'v:clearance:1:0'
+    >>> far = {"v:clearance:1:0": (4.1, 6.0)}  # 5 m off in y, where sigma_y is 3 m
+    >>> assign_fingerprint("v", 4.1, 1.0, far, cov_xy_m2=[[0.01, 0.0], [0.0, 9.0]])
+    'v:clearance:1:0'
     """
-    best: tuple[float, str] | None = None
+    cov = None
+    if cov_xy_m2 is not None:
+        cov = np.asarray(cov_xy_m2, dtype=np.float64)
+        cov = cov if cov.shape == (2, 2) and np.all(np.isfinite(cov)) else None
+    best: tuple[float, float, str] | None = None  # (sigmas, metres, fingerprint)
     for fingerprint, (x, y) in (known or {}).items():
-        d = math.hypot(x - x_gcs, y - y_gcs)
-        if d <= params.snap_radius_m and (best is None or (d, fingerprint) < best):
-            best = (d, fingerprint)
+        d_xy = np.array([x - x_gcs, y - y_gcs])
+        d = math.hypot(*d_xy)
+        sigmas = _ground_sigmas(d_xy, cov)
+        near = d <= params.snap_radius_m or (
+            sigmas <= params.snap_sigmas and d <= params.snap_max_m
+        )
+        # Nearest in sigmas, so a point picks the alarm its own uncertainty favours.
+        key = (min(sigmas, d / max(params.snap_radius_m, 1e-9)), d, fingerprint)
+        if near and (best is None or key < best):
+            best = key
     if best is not None:
-        return best[1]
+        return best[2]
     return clearance_fingerprint(view, x_gcs, y_gcs, cell_m=params.cell_m)
+
+
+def _cov_xy(obj: MeasuredObject) -> np.ndarray | None:
+    cov = np.asarray(obj.cov_gcs, dtype=np.float64)
+    return cov[:2, :2] if cov.shape == (3, 3) else None
 
 
 def _refusal_reason(obj: MeasuredObject, params: RuleParams) -> tuple[RefusalReason, str] | None:
@@ -308,7 +350,7 @@ def decide_object(
     """The verdict on one measured object: a Decision, or a Refusal with its reason."""
     x, y, z = (float(v) for v in obj.X_gcs)
     finite_xy = math.isfinite(x) and math.isfinite(y)
-    fingerprint = assign_fingerprint(view, x, y, known, params) if finite_xy else None
+    fingerprint = assign_fingerprint(view, x, y, known, params, _cov_xy(obj)) if finite_xy else None
     refused = _refusal_reason(obj, params)
     if refused is not None:
         return Refusal(view, fingerprint, obj.object_class, refused[0], refused[1])
@@ -404,7 +446,7 @@ def evaluate_cycle(
     for obj, verdict in zip(objects, verdicts, strict=True):
         if obj.group is None and verdict.fingerprint is not None:
             x, y = float(obj.X_gcs[0]), float(obj.X_gcs[1])
-            fingerprint = assign_fingerprint(view, x, y, placed, params)
+            fingerprint = assign_fingerprint(view, x, y, placed, params, _cov_xy(obj))
             verdict = replace(verdict, fingerprint=fingerprint)
             placed.setdefault(fingerprint, (x, y))
         if isinstance(verdict, Refusal):
