@@ -5,7 +5,9 @@ the daemon on it (SQLite under DIR, the API on 127.0.0.1:N), makes one API key p
 calibrates the view through the admin API as staff do (the daemon proposes the survey from
 the pole markers it finds in the cameras' frames; upload; activate), prints the ready line
 of CONTRACTS.md, and after a short delay drives the crane into the corridor. It runs until
-SIGTERM or SIGINT.
+SIGTERM or SIGINT. With --sim-process the pair runs in a child process (`towerwatch
+sim-cameras`), as the domes are separate machines on a tower: its rendering then takes no
+interpreter time from the daemon and the API.
 """
 
 from __future__ import annotations
@@ -47,6 +49,11 @@ def register(sub: Any) -> None:
         "--crane-delay-s", type=float, default=20.0, help="seconds before the crane drives in"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--sim-process",
+        action="store_true",
+        help="run the simulated pair in a child process (as separate machines are on a tower)",
+    )
     p.set_defaults(run=run)
 
 
@@ -152,12 +159,18 @@ def run(args: argparse.Namespace) -> None:
         signal.signal(sig, lambda *_: stop.set())
 
     scene = load_scene("demo")
-    pair = SimulatedPair(scene, base_port=args.sim_base_port, seed=args.seed)
+    pair: Any
+    if args.sim_process:
+        from towerwatch.sim.remote_pair import RemotePair
+
+        pair = RemotePair("demo", scene, base_port=args.sim_base_port, seed=args.seed)
+    else:
+        pair = SimulatedPair(scene, base_port=args.sim_base_port, seed=args.seed)
     try:
         pair.start()
     except OSError as exc:
         raise InputError(
-            f"simulated pair: cannot listen from port {args.sim_base_port}: {exc.strerror}"
+            f"simulated pair: cannot listen from port {args.sim_base_port}: {exc.strerror or exc}"
         ) from None
     daemon = None
     crane = None
