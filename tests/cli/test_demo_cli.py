@@ -121,14 +121,33 @@ def _on_the_crane(alarm: dict[str, Any]) -> bool:
     return -35.0 < x < 0.0 and 230.0 < y < 275.0  # mast at (-24, 250), jib tip near (-5, 261)
 
 
-def _on_a_scene_object(alarm: dict[str, Any]) -> bool:
-    """Whether an alarm's point lies on one of the demo scene's standing objects (no ghost)."""
+def _ground_sigma_m(demo: Demo, alarm: dict[str, Any]) -> float:
+    """The larger ground sigma of the measurement the alarm's position came from."""
+    detail = demo.get("viewer", f"/api/v1/alarms/{alarm['id']}").json()
+    here = np.asarray(alarm["position_gcs"], dtype=float)
+    m = min(
+        detail["measurements"], key=lambda m: np.linalg.norm(np.subtract(m["position_gcs"], here))
+    )
+    return max(float(v or 0.0) for v in m["sigma_gcs_m"][:2])
+
+
+def _on_a_scene_object(demo: Demo, alarm: dict[str, Any]) -> bool:
+    """Whether an alarm's point lies on one of the demo scene's standing objects (no ghost).
+
+    Within the object's size plus 4 m, or plus three of the point's own ground sigmas: a
+    tree 320 m out is ranged to +-5 m (1 sigma) by a 2 m baseline.
+    """
     x, y, _ = alarm["position_gcs"]
     scene = load_scene("demo")
+    slack_m: float | None = None
     for o in scene.obstacles:
-        reach = 0.5 * max(o.width_m, o.length_m) + 4.0  # the object's size plus range noise
-        if np.hypot(x - o.foot_gcs[0], y - o.foot_gcs[1]) <= reach:
+        d = np.hypot(x - o.foot_gcs[0], y - o.foot_gcs[1]) - 0.5 * max(o.width_m, o.length_m)
+        if d <= 4.0:
             return True
+        if d <= 20.0:  # near enough to be this object mis-ranged: ask its sigma
+            slack_m = 3.0 * _ground_sigma_m(demo, alarm) if slack_m is None else slack_m
+            if d <= slack_m:
+                return True
     # the demo leaves its calibration and check poles standing (4 m, in the corridor)
     poles = [(px, py) for px in scene.poles.x_m for py in scene.poles.y_m]
     poles += [c.foot_gcs[:2] for c in scene.check_poles]
@@ -152,7 +171,10 @@ def test_the_crane_raises_a_clearance_alarm_within_two_minutes(demo: Demo) -> No
     # clearance alarm is on the crane or on one of the scene's objects.
     everything = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
     for other in everything.json()["items"]:
-        assert _on_the_crane(other) or _on_a_scene_object(other), (other["position_gcs"], other)
+        assert _on_the_crane(other) or _on_a_scene_object(demo, other), (
+            other["position_gcs"],
+            other,
+        )
     snap = demo.get("viewer", f"/api/v1/alarms/{alarm['id']}/snapshot")
     assert snap.status_code == 200 and snap.headers["content-type"] == "image/jpeg"
     assert snap.content[:2] == b"\xff\xd8"
@@ -252,7 +274,7 @@ def test_recalibrating_over_standing_alarms_needs_force_and_keeps_seeing_them(
     still = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active").json()
     assert still["items"], still
     for alarm in still["items"]:
-        assert _on_a_scene_object(alarm) and not _on_the_crane(alarm), alarm
+        assert _on_a_scene_object(demo, alarm) and not _on_the_crane(alarm), alarm
 
 
 def test_sigterm_stops_cleanly(demo: Demo) -> None:
