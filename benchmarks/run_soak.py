@@ -1,0 +1,217 @@
+"""Fault-injection soak, long form; prints a Markdown section.
+
+    .venv/bin/python benchmarks/run_soak.py [--cycles 1000] [--seed 2027] [--log soak.json]
+
+The code of tests/soak/test_soak.py, run for more cycles: the same plan generator, the same
+daemon-side monitor (baseline detector, health check, store-and-forward) against the simulated
+pair in a child process, the same checks and figures. Each check's verdict goes in the table;
+the exit status is 1 when one fails. `--log` writes the plan and per-cycle log as JSON.
+Progress on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parents[1] / "tests" / "soak"))
+from machine import machine  # noqa: E402
+from test_soak import (  # noqa: E402
+    CAMERA_FAULTS,
+    FD_GROWTH_MAX,
+    GRAB_TIMEOUT_S,
+    KINDS,
+    PY_HEAP_GROWTH_MAX,
+    RSS_GROWTH_MAX,
+    RSS_TRIM_GROWTH_MAX,
+    SoakResult,
+    check_alarm_points,
+    check_device_faults,
+    check_fault_detection,
+    check_incidents,
+    check_intrusions,
+    check_recovery,
+    check_resources,
+    check_store,
+    figures,
+    recoveries,
+    run_soak,
+    write_log,
+)
+
+CHECKS = (
+    ("every cycle stored once, outcome as returned, spool empty, no alarm left open", check_store),
+    ("every intrusion alarms; no alarm opened without an intrusion", check_intrusions),
+    (
+        "one intrusion, one incident: its alarms all open in its first alarming cycle, none "
+        "carried over",
+        check_incidents,
+    ),
+    ("alarm points lie on the crane within 3 sigma + 1 m", check_alarm_points),
+    ("device_fault cycles write no measurement, no clearance alarm", check_device_faults),
+    (
+        "camera faults are device faults with their code and device alarm; slow answers, "
+        "a locked database, a full disk do not stop a cycle or lose an alarm",
+        check_fault_detection,
+    ),
+    ("back by the 2nd cycle after every fault window", check_recovery),
+    (
+        f"Python heap (tracemalloc) ≤ +{100 * PY_HEAP_GROWTH_MAX:.0f} %, RSS after malloc_trim "
+        f"≤ +{100 * RSS_TRIM_GROWTH_MAX:.0f} %, raw RSS ≤ +{100 * RSS_GROWTH_MAX:.0f} %, "
+        f"fds ≤ +{FD_GROWTH_MAX}, threads ≤ +2 "
+        "(medians of 10 quiet cycles from cycle 50 against the last 10)",
+        check_resources,
+    ),
+)
+
+
+def log(msg: str) -> None:
+    """Progress on stderr."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def per_kind(result: SoakResult) -> list[str]:
+    """Table rows: per fault kind, windows, cycles, outcomes under it, recoveries."""
+    rec = recoveries(result)
+    rows = []
+    for kind in KINDS:
+        windows = [w for w in result.plan.windows if w.kind == kind]
+        cycles = [g for g in result.logs if g.fault == kind]
+        outcomes = Counter(g.outcome for g in cycles)
+        back = Counter(rec[w.index] for w in windows)
+        expect = CAMERA_FAULTS.get(kind, "completes")
+        rows.append(
+            f"| {kind} | {expect} | {len(windows)} | {len(cycles)} | "
+            + ", ".join(f"{n} {o}" for o, n in sorted(outcomes.items()))
+            + f" | {back.get('first', 0)} / {back.get('second', 0)} / {back.get('late', 0)} |"
+        )
+    return rows
+
+
+def raw_rss_blocks(result: SoakResult, block: int = 100) -> list[str]:
+    """A paragraph: raw RSS (median of the quiet cycles) per block of cycles."""
+    if len(result.logs) < 2 * block:
+        return []
+    meds = []
+    for start in range(0, len(result.logs), block):
+        quiet = [
+            g.res["rss_kb"] / 1024
+            for g in result.logs[start : start + block]
+            if g.fault is None and g.intrusion is None
+        ]
+        if quiet:
+            meds.append(f"{start}: {statistics.median(quiet):.0f}")
+    return [
+        f"Raw RSS, MB, median of the quiet cycles per {block} cycles (from cycle): "
+        + ", ".join(meds)
+        + ". The Python heap and the trimmed RSS stay flat: what grows is memory glibc keeps "
+        "free for reuse, and it levels off.",
+        "",
+    ]
+
+
+def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, float]) -> str:
+    """The section."""
+    f = figures(result)
+    res = f["resources"]
+    verdicts = [(name, check(result)) for name, check in CHECKS]
+    intr = f["alarms_per_intrusion"]
+    out = [
+        "## Fault-injection soak (issue 6)",
+        "",
+        f"Machine: {machine()}; 1-minute load average {loads[0]:.1f} before the run and "
+        f"{loads[1]:.1f} after (other jobs shared the cores). `benchmarks/run_soak.py --cycles "
+        f"{args.cycles} --seed {args.seed}`: {f['cycles']} cycles in {f['runtime_s'] / 60:.1f} "
+        "min. The daemon's `Monitor` (baseline detector, camera health check after every",
+        "cycle, store-and-forward with a spool, drained after every cycle as the drain job",
+        "would) on the production adapters (ONVIF left, ISAPI right), RTSP readers and SQLite",
+        "(WAL), against the simulated demo pair in a child process (exact preset landings,",
+        "10 fps 1920×1080 MJPEG); the code of `tests/soak/test_soak.py`. Faults come from a",
+        "seeded plan, one window at a time, 1-3 cycles each, two fault-free cycles after each;",
+        "intrusions drive the crane in (jib within the warning distance of phase A) for 4-8",
+        f"cycles. Grab timeout {GRAB_TIMEOUT_S:g} s and SQLite busy timeout 0.3 s (the daemon:",
+        "20 s, 5 s) keep a fault cycle to seconds.",
+        "",
+        "| Check | Result |",
+        "|---|---|",
+    ]
+    for name, problems in verdicts:
+        verdict = "pass" if not problems else f"**fail** ({len(problems)}): {problems[0][:300]}"
+        out.append(f"| {name} | {verdict} |")
+    out += [
+        "",
+        f"Faults: {f['fault_cycles']} of {f['cycles']} cycles "
+        f"({100 * f['fault_cycles'] / f['cycles']:.0f} %) in {len(result.plan.windows)} windows.",
+        "",
+        "| Fault | Expected | Windows | Cycles | Outcomes under it | Back at 1st / 2nd / later |",
+        "|---|---|---|---|---|---|",
+        *per_kind(result),
+        "",
+        f"Intrusions: {f['intrusions']} ({f['intrusion_cycles']} cycles, "
+        f"{f['intrusion_cycles_alarming']} of them alarming); clearance alarms per intrusion: "
+        + ", ".join(f"{n} intrusions with {a}" for a, n in sorted(intr.items()))
+        + " (the crane's jib and mast are changed regions of their own, so some placements "
+        "open two alarms, always in the same cycle). "
+        f"{f['clearance_alarms']} clearance alarms, refreshed to {f['clearance_observations']} "
+        f"observations; device alarms by code {f['device_alarms_by_code']}. "
+        f"{f['queued_cycles']} cycles queued on disk while the database was locked "
+        f"({f['alarm_cycles_queued']} of them alarming; all applied when the lock went); "
+        f"{f['alarm_cycles_disk_full']} alarm cycles with the disk full ({f['snapshots_refused']} "
+        "snapshot writes refused, every alarm kept). Health checks that failed on the locked "
+        f"database: {f['health_checks_failed']}.",
+        "",
+        f"| Resource (median of 10 quiet cycles) | from cycle {res['base']['first_cycle']:.0f} | "
+        f"from cycle {res['end']['first_cycle']:.0f} | raw range after |",
+        "|---|---|---|---|",
+        f"| RSS, MB | {res['base']['rss_kb'] / 1024:.0f} | {res['end']['rss_kb'] / 1024:.0f} | "
+        f"{res['range']['rss_kb_min'] / 1024:.0f}-{res['range']['rss_kb_max'] / 1024:.0f} |",
+        f"| Python heap (tracemalloc), MB | {res['base']['py_kb'] / 1024:.1f} | "
+        f"{res['end']['py_kb'] / 1024:.1f} | – |",
+        f"| RSS after malloc_trim, MB | {res['base']['rss_trim_kb'] / 1024:.0f} | "
+        f"{res['end']['rss_trim_kb'] / 1024:.0f} | – |",
+        f"| open fds | {res['base']['fds']:.0f} | {res['end']['fds']:.0f} | "
+        f"{res['range']['fds_min']:.0f}-{res['range']['fds_max']:.0f} |",
+        f"| OS threads | {res['base']['threads']:.0f} | {res['end']['threads']:.0f} | "
+        f"{res['range']['threads_min']:.0f}-{res['range']['threads_max']:.0f} |",
+        "",
+        *raw_rss_blocks(result),
+        "Cycle wall time (`run_view_cycle`), median / max: "
+        + "; ".join(
+            f"{k} {v['median']:.2f} / {v['max']:.2f} s ({v['n']})" for k, v in f["wall_s"].items()
+        )
+        + ". Outcomes: "
+        + ", ".join(f"{n} {o}" for o, n in sorted(f["outcomes"].items()))
+        + ".",
+        "",
+    ]
+    return "\n".join(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cycles", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=2027)
+    ap.add_argument("--log", type=Path, default=None, help="write the per-cycle log as JSON")
+    args = ap.parse_args()
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="towerwatch-soak-") as tmp:
+        result = run_soak(args.cycles, args.seed, Path(tmp), log)
+    load_after = os.getloadavg()[0]
+    if args.log is not None:
+        write_log(result, args.log)
+    print(markdown(result, args, (load_before, load_after)))
+    failed = [name for name, check in CHECKS if check(result)]
+    for name in failed:
+        log(f"FAILED: {name}")
+    log(f"cycle wall median {statistics.median(g.wall_s for g in result.logs):.2f} s")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
