@@ -21,6 +21,7 @@ COMMANDS = (
     "propose-survey",
     "locate",
     "match",
+    "fit-conductors",
     "checkerboard",
     "reproduce",
     "sim-cameras",

@@ -88,6 +88,26 @@ def read_gray(path: str | Path, what: str) -> NDArray[np.uint8]:
     return gray
 
 
+def read_pair(
+    left_path: str | Path, right_path: str | Path, image_size: tuple[int, int]
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """Both images as gray, checked against each other and the calibration's size."""
+    left = read_gray(left_path, "left image")
+    right = read_gray(right_path, "right image")
+    if left.shape != right.shape:
+        raise InputError(
+            f"left image is {left.shape[1]}x{left.shape[0]} but right image is "
+            f"{right.shape[1]}x{right.shape[0]}"
+        )
+    w, h = image_size
+    for what, img in (("left image", left), ("right image", right)):
+        if img.shape != (h, w):
+            raise InputError(
+                f"{what} is {img.shape[1]}x{img.shape[0]}, the calibration is for {w}x{h}"
+            )
+    return left, right
+
+
 def default_depth_range(cal: StereoCalibration) -> tuple[float, float]:
     """(near, far) metres from the rig's scale: disparity half the image width down to 0.01 px."""
     if not cal.baseline_m > 0.0:
@@ -156,19 +176,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Match every query along its epipolar curve; null (with a reason) where unreliable."""
     cal = calibration_from_dict(read_json(args.calibration, "calibration"))
     ids, uvs, depths = parse_queries(read_json(args.queries, "queries"), cal.image_size)
-    left = read_gray(args.left_image, "left image")
-    right = read_gray(args.right_image, "right image")
-    if left.shape != right.shape:
-        raise InputError(
-            f"left image is {left.shape[1]}x{left.shape[0]} but right image is "
-            f"{right.shape[1]}x{right.shape[0]}"
-        )
-    w, h = cal.image_size
-    for what, img in (("left image", left), ("right image", right)):
-        if img.shape != (h, w):
-            raise InputError(
-                f"{what} is {img.shape[1]}x{img.shape[0]}, the calibration is for {w}x{h}"
-            )
+    left, right = read_pair(args.left_image, args.right_image, cal.image_size)
     near_far = depths if depths is not None else default_depth_range(cal)
     matches = [
         _answer(qid, match_along_epipolar(left, right, uv, cal.left, cal.right, near_far))
