@@ -25,16 +25,10 @@ from towerwatch.commands.match import read_pair
 from towerwatch.config.loader import ConfigError, load_config
 from towerwatch.fileio import read_json
 from towerwatch.formats.calibration_file import calibration_from_dict
-from towerwatch.formats.values import parse_vector
-from towerwatch.geometry.conductor import Catenary
+from towerwatch.formats.conductor_marks import parse_marks
 from towerwatch.geometry.errors import InputError
 from towerwatch.monitoring.runtime import config_conductors
-from towerwatch.vision.conductors import (
-    ConductorFit,
-    RefitRefused,
-    fit_conductor_from_marks,
-    refit_conductor,
-)
+from towerwatch.vision.conductors import measure_conductors
 
 
 def register(sub: Any) -> None:
@@ -46,38 +40,6 @@ def register(sub: Any) -> None:
     p.add_argument("right_image", help="right image, same size")
     p.add_argument("--marks", default=None, help='{"marks": {"A": [[u, v], ...]}} (left pixels)')
     p.set_defaults(run=run)
-
-
-def parse_marks(doc: Any, phases: set[str]) -> dict[str, list[tuple[float, float]]]:
-    """Marks per phase from a MARKS document; InputError names what is wrong."""
-    if not isinstance(doc, dict) or not isinstance(doc.get("marks"), dict) or not doc["marks"]:
-        raise InputError('marks file: expected {"marks": {"PHASE": [[u, v], ...]}}')
-    out: dict[str, list[tuple[float, float]]] = {}
-    for name, points in doc["marks"].items():
-        if name not in phases:
-            raise InputError(f"marks file: no conductor {name!r} in the config", sorted(phases))
-        if not isinstance(points, list) or not points:
-            raise InputError(f"marks file: {name}: expected a list of [u, v] pixels")
-        uvs = []
-        for k, p in enumerate(points):
-            uv = parse_vector(p, 2, f"marks {name}[{k}]")
-            assert uv is not None  # parse_vector returns None only when null is allowed
-            uvs.append((uv[0], uv[1]))
-        out[name] = uvs
-    return out
-
-
-def _answer(model: Catenary, fit: ConductorFit | None, error: str | None) -> dict[str, Any]:
-    return {
-        "name": model.name,
-        "model_sag_m": model.sag_m,
-        "sag_m": None if fit is None else round(fit.sag_m, 4),
-        "sigma_sag_m": None if fit is None else round(fit.sigma_sag_m, 4),
-        "rms_m": None if fit is None else round(fit.rms_m, 4),
-        "points_used": 0 if fit is None else len(fit.points_gcs),
-        "refused": {} if fit is None else fit.refused,
-        "error": error,
-    }
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -94,20 +56,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.marks is not None:
         marks = parse_marks(read_json(args.marks, "marks"), set(models))
     left, right = read_pair(args.left_image, args.right_image, cal.image_size)
-    answers = []
-    for name, model in models.items():
-        if marks is not None and name not in marks:
-            continue
-        try:
-            if marks is None:
-                fit = refit_conductor(left, right, cal, model)
-            else:
-                attachments = (model.A_gcs.tolist(), model.B_gcs.tolist())
-                fit = fit_conductor_from_marks(left, right, cal, name, marks[name], attachments)
-        except RefitRefused as exc:
-            answers.append(_answer(model, None, str(exc)))
-            continue
-        answers.append(_answer(model, fit, None))
+    answers = [
+        r.as_dict() for r in measure_conductors(left, right, cal, list(models.values()), marks)
+    ]
     return {
         "measured": sum(a["sag_m"] is not None for a in answers),
         "conductors": answers,

@@ -32,7 +32,7 @@ with too few points, or whose sag sigma or residual is too large, raises `RefitR
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -618,3 +618,54 @@ def fit_conductor_from_marks(
         )
     min_points = 2 if att is not None else 3
     return _fit_matches(name, cal, matches, att, min_points, max_sigma_sag_m, max_rms_m)
+
+
+@dataclass(frozen=True)
+class ConductorResult:
+    """One configured phase measured from a pair, or why not."""
+
+    model: Catenary
+    fit: ConductorFit | None
+    error: str | None
+
+    def as_dict(self) -> dict[str, object]:
+        """The JSON answer of `towerwatch fit-conductors` and the admin API."""
+        f = self.fit
+        return {
+            "name": self.model.name,
+            "model_sag_m": self.model.sag_m,
+            "sag_m": None if f is None else round(f.sag_m, 4),
+            "sigma_sag_m": None if f is None else round(f.sigma_sag_m, 4),
+            "rms_m": None if f is None else round(f.rms_m, 4),
+            "points_used": 0 if f is None else len(f.points_gcs),
+            "refused": {} if f is None else f.refused,
+            "error": self.error,
+        }
+
+
+def measure_conductors(
+    left: NDArray[np.generic],
+    right: NDArray[np.generic],
+    cal: StereoCalibration,
+    models: Sequence[Catenary],
+    marks: Mapping[str, Sequence[tuple[float, float]]] | None = None,
+    params: LineParams = LineParams(),  # noqa: B008 - frozen
+) -> list[ConductorResult]:
+    """Every model refitted from the pair; with `marks`, only the phases marked, from them."""
+    out = []
+    for model in models:
+        if marks is not None and model.name not in marks:
+            continue
+        try:
+            if marks is None:
+                fit = refit_conductor(left, right, cal, model, params)
+            else:
+                attachments = (model.A_gcs.tolist(), model.B_gcs.tolist())
+                fit = fit_conductor_from_marks(
+                    left, right, cal, model.name, marks[model.name], attachments, params
+                )
+        except RefitRefused as exc:
+            out.append(ConductorResult(model, None, str(exc)))
+            continue
+        out.append(ConductorResult(model, fit, None))
+    return out
