@@ -45,6 +45,7 @@ from towerwatch.formats.calibration_file import calibration_from_dict
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.errors import InputError
+from towerwatch.monitoring.conductor_check import measure_view_conductors
 from towerwatch.monitoring.cycle import (
     ActiveCalibration,
     CalibrationUnusable,
@@ -62,6 +63,7 @@ from towerwatch.monitoring.service import (
     CycleBusy,
     MonitorError,
     MonitorStatus,
+    NotCalibrated,
     ReferenceCapture,
     UnknownView,
     ViewRuntime,
@@ -342,6 +344,34 @@ class Monitor:
     def calibration_changed(self, view: str) -> None:
         """Drop the cached active calibration of the view; the next cycle reloads it."""
         self._state(view).stale = True
+
+    def measure_conductors(
+        self, view: str, marks: Mapping[str, Sequence[tuple[float, float]]] | None = None
+    ) -> dict[str, Any]:
+        """The view's presets, a fresh pair, each phase's sag measured (nothing is changed)."""
+        state = self._state(view)
+        if self.shutdown.is_set():
+            raise CycleBusy("the daemon is stopping")
+        if not state.lock.acquire(blocking=False):
+            raise CycleBusy(f"view {view} is in a cycle or a reference capture")
+        try:
+            with self._hold_cameras(view):
+                active = self._current_calibration(state)
+                if active is None:
+                    raise NotCalibrated(
+                        state.calibration_problem or f"view {view} has no active calibration"
+                    )
+                try:
+                    self._goto_presets(state.config)
+                except (DeviceError, ValueError) as exc:  # ValueError: a bad preset id
+                    raise CaptureFailed(f"view {view}: {self._scrub(str(exc))}") from None
+                capture = self._capture(view)
+        finally:
+            state.lock.release()
+        # The fit runs with the cameras and the view free: it is CPU only.
+        return measure_view_conductors(
+            view, capture, active, state.context.conductors, marks, self.params.registration
+        )
 
     # --- scheduler entry points ------------------------------------------------------------
 

@@ -7,6 +7,7 @@ crossing this boundary is a small frozen dataclass of plain values.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import TYPE_CHECKING, Any, Protocol
@@ -28,6 +29,10 @@ class UnknownView(MonitorError, LookupError):
 
 class CycleBusy(MonitorError):
     """The view is in a cycle (or a reference capture) right now."""
+
+
+class NotCalibrated(MonitorError):
+    """The view has no usable active calibration; the message says why."""
 
 
 class CaptureFailed(MonitorError):
@@ -108,4 +113,12 @@ class MonitorService(Protocol):
 
     def calibration_changed(self, view: str) -> None:
         """Drop what the daemon cached of the view's active calibration."""
+        ...
+
+    def measure_conductors(
+        self, view: str, marks: Mapping[str, Sequence[tuple[float, float]]] | None = None
+    ) -> dict[str, Any]:
+        """Each phase's sag measured at the view's presets (monitoring.conductor_check), or
+        only the marked phases from staff marks (UnknownView, CycleBusy, NotCalibrated,
+        CaptureFailed)."""
         ...
