@@ -62,21 +62,25 @@ async def get_cursor_key(request: Request) -> bytes:
     return key
 
 
-def get_monitor(request: Request) -> MonitorService | None:
+# The dependencies that only read app.state are `async def`: FastAPI runs a plain `def`
+# dependency in a worker thread, a hop to another thread and back for every request.
+
+
+async def get_monitor(request: Request) -> MonitorService | None:
     """The attached surveillance daemon, or None (API over a database only)."""
     monitor: MonitorService | None = request.app.state.monitor
     return monitor
 
 
-def require_monitor(request: Request) -> MonitorService:
+async def require_monitor(request: Request) -> MonitorService:
     """The attached surveillance daemon; 503 when the API runs without one."""
-    monitor = get_monitor(request)
+    monitor: MonitorService | None = request.app.state.monitor
     if monitor is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "no surveillance daemon attached")
     return monitor
 
 
-def get_data_dir(request: Request) -> Path | None:
+async def get_data_dir(request: Request) -> Path | None:
     """The tower's data directory (snapshots, reference frames), or None if not configured."""
     data_dir: Path | None = request.app.state.data_dir
     return data_dir
