@@ -151,7 +151,7 @@ def test_metrics_are_per_app_and_live(
             name, labels = "towerwatch_alarms_active", {"kind": "clearance", "severity": "critical"}
             assert _value(_scrape(first, tokens), name, **labels) == 1
             assert _value(_scrape(second, other_tokens), name, **labels) == 0
-            with factory.begin() as s:  # evaluated at scrape time, not cached
+            with factory.begin() as s:  # a write here drops the cached counts
                 upsert_clearance_alarm(s, _clearance("span12:clearance:5:30", "critical"))
             assert _value(_scrape(first, tokens), name, **labels) == 2
             # Without a daemon there are no camera or view gauges.

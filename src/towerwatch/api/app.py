@@ -223,7 +223,7 @@ def create_app(
     app.state.data_dir = data_dir
     app.state.tower_id = tower_id
     app.state.started_at = utcnow()
-    app.state.metrics_registry = build_registry(session_factory, monitor)
+    app.state.metrics_registry = build_registry(session_factory, monitor, app.state.read_cache)
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
     app.add_exception_handler(StarletteHTTPException, http_error_handler)

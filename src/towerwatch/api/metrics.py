@@ -2,7 +2,9 @@
 
 Each app builds its own `CollectorRegistry` (nothing global, nothing at import time) holding
 a `TowerCollector`: a few grouped COUNT queries and one `MonitorService.status()` call per
-scrape, so a scrape stays cheap however many alarms and cycles the database holds.
+scrape, so a scrape stays cheap however many alarms and cycles the database holds. With the
+app's read cache the counts are reused for up to its TTL (1 s) until this process writes;
+the daemon's gauges are read on every scrape.
 """
 
 from __future__ import annotations
@@ -17,21 +19,62 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from towerwatch.api.readcache import ReadCache
 from towerwatch.monitoring.service import MonitorError, MonitorService
 from towerwatch.storage.cycles import CYCLE_OUTCOMES, last_cycle_per_view
 from towerwatch.storage.models import ALARM_KINDS, SEVERITIES, Alarm, Cycle
 
 logger = logging.getLogger(__name__)
 
+_COUNTS_KEY = ("metrics", "counts")
+# active alarms by (kind, severity); finished cycles by (view, outcome); newest cycle per view
+_Counts = tuple[dict[tuple[str, str], int], dict[tuple[str, str], int], dict[str, float]]
+
 
 class TowerCollector(Collector):
     """Alarm, cycle, camera and view gauges read from the database and the daemon."""
 
     def __init__(
-        self, session_factory: sessionmaker[Session], monitor: MonitorService | None
+        self,
+        session_factory: sessionmaker[Session],
+        monitor: MonitorService | None,
+        cache: ReadCache | None = None,
     ) -> None:
         self._session_factory = session_factory
         self._monitor = monitor
+        self._cache = cache
+
+    def _counts(self) -> _Counts:
+        """Active alarms by kind and severity, finished cycles by view and outcome, and each
+        view's newest cycle time: from the read cache, else three queries."""
+        cached = self._cache.get(_COUNTS_KEY) if self._cache is not None else None
+        if cached is not None:
+            counts: _Counts = cached
+            return counts
+        generation = self._cache.generation if self._cache is not None else 0
+        with self._session_factory() as session:
+            alarm_counts = session.execute(
+                select(Alarm.kind, Alarm.severity, func.count())
+                .where(Alarm.active.is_(True))
+                .group_by(Alarm.kind, Alarm.severity)
+            ).all()
+            cycle_counts = session.execute(
+                select(Cycle.view, Cycle.outcome, func.count())
+                .where(Cycle.outcome.is_not(None))
+                .group_by(Cycle.view, Cycle.outcome)
+            ).all()
+            newest = last_cycle_per_view(session)  # by max(id): an index-only lookup
+            counts = (
+                {(str(kind), str(severity)): int(n) for kind, severity, n in alarm_counts},
+                {(str(view), str(outcome)): int(n) for view, outcome, n in cycle_counts},
+                {
+                    view: (cycle.finished or cycle.started).timestamp()
+                    for view, cycle in newest.items()
+                },
+            )
+        if self._cache is not None:
+            self._cache.put(_COUNTS_KEY, counts, generation)
+        return counts
 
     def collect(self) -> Iterator[Metric]:
         """The metric families of one scrape."""
@@ -57,18 +100,7 @@ class TowerCollector(Collector):
             labels=["view"],
         )
         try:
-            with self._session_factory() as session:
-                alarm_counts = session.execute(
-                    select(Alarm.kind, Alarm.severity, func.count())
-                    .where(Alarm.active.is_(True))
-                    .group_by(Alarm.kind, Alarm.severity)
-                ).all()
-                cycle_counts = session.execute(
-                    select(Cycle.view, Cycle.outcome, func.count())
-                    .where(Cycle.outcome.is_not(None))
-                    .group_by(Cycle.view, Cycle.outcome)
-                ).all()
-                newest = last_cycle_per_view(session)  # by max(id): an index-only lookup
+            alarm_counts, cycle_counts, newest = self._counts()
         except SQLAlchemyError as exc:
             logger.warning("metrics: database query failed: %s", type(exc).__name__)
             up.add_metric([], 0.0)
@@ -78,18 +110,17 @@ class TowerCollector(Collector):
         yield up
         # Every combination is exported, zeros included, so series do not vanish.
         by_kind = {(kind, severity): 0 for kind in ALARM_KINDS for severity in SEVERITIES}
-        by_kind.update({(kind, severity): n for kind, severity, n in alarm_counts})
+        by_kind.update(alarm_counts)
         for (kind, severity), n in sorted(by_kind.items()):
             alarms.add_metric([kind, severity], float(n))
         yield alarms
         by_outcome = {(view, outcome): 0 for view in views for outcome in CYCLE_OUTCOMES}
-        by_outcome.update({(view, str(outcome)): n for view, outcome, n in cycle_counts})
+        by_outcome.update(cycle_counts)
         for (view, outcome), n in sorted(by_outcome.items()):
             cycles.add_metric([view, outcome], float(n))
         yield cycles
-        for view, cycle in sorted(newest.items()):
-            stamp = cycle.finished or cycle.started
-            last.add_metric([view], stamp.timestamp())
+        for view, stamp in sorted(newest.items()):
+            last.add_metric([view], stamp)
         yield last
 
     def _monitor_families(self) -> Iterator[Metric]:
@@ -140,10 +171,12 @@ class TowerCollector(Collector):
 
 
 def build_registry(
-    session_factory: sessionmaker[Session], monitor: MonitorService | None
+    session_factory: sessionmaker[Session],
+    monitor: MonitorService | None,
+    cache: ReadCache | None = None,
 ) -> CollectorRegistry:
     """A fresh registry with the tower's collector and this process's CPU/memory metrics."""
     registry = CollectorRegistry(auto_describe=False)
-    registry.register(TowerCollector(session_factory, monitor))
+    registry.register(TowerCollector(session_factory, monitor, cache))
     ProcessCollector(registry=registry)
     return registry

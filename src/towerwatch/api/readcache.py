@@ -1,8 +1,12 @@
-"""Short-lived in-process caches of the hot read path: API keys by digest, alarm list pages.
+"""Short-lived in-process caches of the hot read path: API keys by digest, and the answers
+of the read routes (alarm pages and details, cycle pages, calibrations, the database part of
+/status and /metrics).
 
-Entries live at most ``ttl_s`` (1 s): a key revoked or an alarm written by another process
-is seen within that. Writes through this process's session factory (cycles, acks, key
-revocation) bump a generation that drops every entry at once, so read-your-writes holds.
+Entries live at most ``ttl_s`` (1 s): a key revoked or a row written by another process is
+seen within that. Every write through this process's session factory (cycles, alarms, acks,
+calibrations, key revocation; ORM flushes and bulk UPDATE/DELETE alike) bumps a generation
+that drops every entry at once, so read-your-writes holds. The one write that does not is a
+key's throttled ``last_used`` stamp, which no cached answer shows.
 """
 
 from __future__ import annotations
@@ -13,17 +17,19 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any
 
+from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel
 from sqlalchemy import event, inspect
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import ORMExecuteState, Session, sessionmaker
 
-from towerwatch.storage.models import Alarm, ApiKey
+from towerwatch.storage.models import ApiKey
 
 DEFAULT_TTL_S = 1.0
 MAX_ENTRIES = 1024
 
 
 class ReadCache:
-    """A TTL cache dropped whole when this process commits a change to alarms or API keys."""
+    """A TTL cache dropped whole when this process commits a change to the database."""
 
     def __init__(
         self, session_factory: sessionmaker[Session], ttl_s: float = DEFAULT_TTL_S
@@ -33,22 +39,30 @@ class ReadCache:
         self._entries: dict[Any, tuple[int, float, Any]] = {}
         self._lock = threading.Lock()
         self._pending: dict[Any, asyncio.Future[Any]] = {}
+        self.hits = 0
+        self.misses = 0
         event.listen(session_factory, "after_flush", self._after_flush)
         event.listen(session_factory, "after_commit", self._after_commit)
+        event.listen(session_factory, "do_orm_execute", self._on_execute)
         event.listen(session_factory, "after_bulk_update", self._after_bulk)
+        event.listen(session_factory, "after_bulk_delete", self._after_bulk)
 
     @staticmethod
     def _after_flush(session: Session, _ctx: Any) -> None:
         for obj in (*session.new, *session.dirty, *session.deleted):
-            if isinstance(obj, Alarm | ApiKey) and not (
-                isinstance(obj, ApiKey) and _only_last_used(obj)
-            ):
+            if not (isinstance(obj, ApiKey) and _only_last_used(obj)):
                 session.info["readcache_stale"] = True
                 return
 
     @staticmethod
-    def _after_bulk(update_context: Any) -> None:
-        update_context.session.info["readcache_stale"] = True
+    def _on_execute(state: ORMExecuteState) -> None:
+        """Bulk INSERT/UPDATE/DELETE statements (retention, alarm links) write too."""
+        if state.is_insert or state.is_update or state.is_delete:
+            state.session.info["readcache_stale"] = True
+
+    @staticmethod
+    def _after_bulk(context: Any) -> None:
+        context.session.info["readcache_stale"] = True
 
     def _after_commit(self, session: Session) -> None:
         if session.info.pop("readcache_stale", False):
@@ -61,7 +75,9 @@ class ReadCache:
         returned and not cached)."""
         value = self.get(key)
         if value is not None:
+            self.hits += 1
             return value
+        self.misses += 1
         pending = self._pending.get(key)
         if pending is not None:
             return await asyncio.shield(pending)
@@ -151,3 +167,21 @@ class KeyMemory:
         if seen is None or self._clock() - seen[0] > self.max_age_s:
             return None
         return seen[1]
+
+
+async def cached_json(
+    cache: ReadCache,
+    factory: sessionmaker[Session],
+    key: Any,
+    read: Callable[[Session], BaseModel | None],
+) -> bytes | None:
+    """The JSON of the model read(session) answers, from the cache or else read in one short
+    transaction and encoded in one worker thread; None (not cached) when read answers None."""
+
+    def compute() -> bytes | None:
+        with factory.begin() as session:
+            model = read(session)
+            return None if model is None else model.__pydantic_serializer__.to_json(model)
+
+    body: bytes | None = await cache.fetch(key, lambda: run_in_threadpool(compute))
+    return body

@@ -358,6 +358,22 @@ class ViewStatus(_Out):
         active: models.Calibration | None,
     ) -> ViewStatus:
         """The status of a view from the daemon's runtime record and its rows."""
+        return cls.from_parts(
+            name,
+            runtime,
+            None if last_cycle is None else Cycle.from_row(last_cycle),
+            None if active is None else ActiveCalibrationRef.from_row(active),
+        )
+
+    @classmethod
+    def from_parts(
+        cls,
+        name: str,
+        runtime: ViewRuntime | None,
+        last_cycle: Cycle | None,
+        active: ActiveCalibrationRef | None,
+    ) -> ViewStatus:
+        """The status of a view from the daemon's runtime record and its rows' schemas."""
         return cls(
             name=name,
             enabled=None if runtime is None else runtime.enabled,
@@ -365,8 +381,8 @@ class ViewStatus(_Out):
             running=None if runtime is None else runtime.running,
             next_run=None if runtime is None else runtime.next_run,
             pending_flags=None if runtime is None else runtime.pending_flags,
-            last_cycle=None if last_cycle is None else Cycle.from_row(last_cycle),
-            active_calibration=None if active is None else ActiveCalibrationRef.from_row(active),
+            last_cycle=last_cycle,
+            active_calibration=active,
         )
 
 

@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api.deps import CursorKeyDep, DataDirDep, OperatorKey, SessionDep, ViewerKey
 from towerwatch.api.files import JPEG_RESPONSE, jpeg_response, read_confined
+from towerwatch.api.readcache import cached_json
 from towerwatch.api.schemas import (
     AckRequest,
     Alarm,
@@ -110,13 +111,24 @@ def _alarm_page_json(
         )
 
 
-@router.get("/{alarm_id}", summary="One alarm with its measurement history", responses=_NOT_FOUND)
-def get_alarm_route(session: SessionDep, _key: ViewerKey, alarm_id: AlarmId) -> AlarmDetail:
+@router.get(
+    "/{alarm_id}",
+    summary="One alarm with its measurement history",
+    responses=_NOT_FOUND,
+    response_model=AlarmDetail,
+)
+async def get_alarm_route(_key: ViewerKey, request: Request, alarm_id: AlarmId) -> Response:
     """The alarm and its measurements, oldest first; 404 if unknown."""
-    row = get_alarm(session, alarm_id)
-    if row is None:
+
+    def read(session: Session) -> AlarmDetail | None:
+        row = get_alarm(session, alarm_id)
+        return None if row is None else AlarmDetail.from_row(row)
+
+    state = request.app.state
+    body = await cached_json(state.read_cache, state.session_factory, ("alarm", alarm_id), read)
+    if body is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no alarm {alarm_id}")
-    return AlarmDetail.from_row(row)
+    return Response(body, media_type="application/json")
 
 
 @router.get(

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
+from sqlalchemy.orm import Session
 
 from towerwatch.api.deps import SessionDep, ViewerKey
+from towerwatch.api.readcache import cached_json
 from towerwatch.api.schemas import (
     MAX_ROW_ID,
     VIEW_NAME_PATTERN,
@@ -22,15 +24,21 @@ CalibrationId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="calibratio
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"description": "no calibration has this id"}}
 
 
-@router.get("", summary="List calibrations, newest first")
-def list_calibrations_route(
+@router.get("", summary="List calibrations, newest first", response_model=CalibrationList)
+async def list_calibrations_route(
     _key: ViewerKey,
-    session: SessionDep,
+    request: Request,
     view: Annotated[str | None, Query(pattern=VIEW_NAME_PATTERN)] = None,
-) -> CalibrationList:
+) -> Response:
     """Every stored calibration (optionally of one view), without the documents."""
-    rows = list_calibrations(session, view=view)
-    return CalibrationList(items=[Calibration.from_row(row) for row in rows])
+
+    def read(session: Session) -> CalibrationList:
+        rows = list_calibrations(session, view=view)
+        return CalibrationList(items=[Calibration.from_row(row) for row in rows])
+
+    state = request.app.state
+    body = await cached_json(state.read_cache, state.session_factory, ("calibrations", view), read)
+    return Response(body, media_type="application/json")
 
 
 @router.get("/{calibration_id}", summary="One calibration with its document", responses=_NOT_FOUND)

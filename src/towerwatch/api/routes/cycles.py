@@ -5,10 +5,12 @@ from __future__ import annotations
 import logging
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
+from sqlalchemy.orm import Session
 
 from towerwatch.api.deps import DataDirDep, SessionDep, ViewerKey
 from towerwatch.api.files import JPEG_RESPONSE, jpeg_response, read_confined
+from towerwatch.api.readcache import cached_json
 from towerwatch.api.schemas import (
     MAX_ROW_ID,
     VIEW_NAME_PATTERN,
@@ -27,21 +29,29 @@ CycleId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="cycle id")]
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"description": "no cycle has this id"}}
 
 
-@router.get("", summary="List cycles, newest first")
-def list_cycles_route(
+@router.get("", summary="List cycles, newest first", response_model=CycleList)
+async def list_cycles_route(
     _key: ViewerKey,
-    session: SessionDep,
+    request: Request,
     view: Annotated[str | None, Query(pattern=VIEW_NAME_PATTERN)] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_CYCLE_PAGE)] = 50,
     before: Annotated[
         int | None, Query(ge=1, le=MAX_ROW_ID, description="only cycles with a smaller id")
     ] = None,
-) -> CycleList:
+) -> Response:
     """One page of cycles (optionally of one view); pass next_before as before for the next."""
-    rows = list_cycles(session, view=view, limit=limit + 1, before_id=before)
-    page = rows[:limit]
-    next_before = page[-1].id if len(rows) > limit else None
-    return CycleList(items=[Cycle.from_row(row) for row in page], next_before=next_before)
+
+    def read(session: Session) -> CycleList:
+        rows = list_cycles(session, view=view, limit=limit + 1, before_id=before)
+        page = rows[:limit]
+        next_before = page[-1].id if len(rows) > limit else None
+        return CycleList(items=[Cycle.from_row(row) for row in page], next_before=next_before)
+
+    state = request.app.state
+    body = await cached_json(
+        state.read_cache, state.session_factory, ("cycles", view, limit, before), read
+    )
+    return Response(body, media_type="application/json")
 
 
 @router.get("/{cycle_id}", summary="One cycle with its measurements", responses=_NOT_FOUND)
