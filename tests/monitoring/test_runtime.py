@@ -29,13 +29,17 @@ from towerwatch.devices.base import PTZCamera, PTZPosition
 from towerwatch.fileio import write_json_atomic
 from towerwatch.formats.calibration_file import calibration_to_dict
 from towerwatch.geometry.calibrate import calibrate_survey
+from towerwatch.geometry.calibration import StereoCalibration
+from towerwatch.geometry.camera import project
+from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.errors import InputError
 from towerwatch.monitoring.cycle import CycleParams
 from towerwatch.monitoring.detector import Candidate
 from towerwatch.monitoring.runtime import Monitor
-from towerwatch.monitoring.service import CaptureFailed, CycleBusy, UnknownView
+from towerwatch.monitoring.service import CaptureFailed, CycleBusy, NotCalibrated, UnknownView
 from towerwatch.sim.cameras import SimulatedPair
 from towerwatch.sim.demo_site import demo_config, survey_where_heads_stand
+from towerwatch.sim.optics import camera_at
 from towerwatch.sim.scene import load_scene
 from towerwatch.storage import calibrations as calibration_store
 from towerwatch.storage.engine import make_engine, make_session_factory
@@ -398,3 +402,62 @@ def test_calibration_import_cache_and_unusable_references(
     alarms = _device_alarms(monitor, "no_active_calibration")
     assert [(a.view, a.active) for a in alarms] == [("span-a", True)]
     assert "reference frame" in alarms[0].message
+
+
+@pytest.mark.slow
+def test_the_conductors_are_measured_at_the_presets_against_the_active_calibration(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    # Exact landings: the import's own goto must land where this calibration was taken (a
+    # landing 0.05 deg off is ~5 px at the conductors, more than registration takes out there).
+    sigmas = {side: site.pair.cameras[side].ptz._sigma for side in SIDES}
+    for side in SIDES:
+        site.pair.cameras[side].ptz._sigma = 0.0
+        site.pair.cameras[side].ptz.goto_preset("1")
+    try:
+        _measure_conductors_at_presets(site, make_monitor, tmp_path)
+    finally:
+        for side in SIDES:
+            site.pair.cameras[side].ptz._sigma = sigmas[side]
+
+
+def _measure_conductors_at_presets(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    # The heads' true cameras: a calibration from the pole survey fits the corridor, and
+    # extrapolated to the top rows where the conductors hang it gives sags with sigmas of
+    # 1-3 m, which are refused (the unit tests cover refusals); here the plumbing is tested.
+    cams = {s: camera_at(c.spec, c.ptz.position()) for s, c in site.pair.cameras.items()}
+    cal = StereoCalibration(site.pair.scene.image_size, cams["left"], cams["right"])
+    cal_path = tmp_path / "span.json"
+    write_json_atomic(cal_path, calibration_to_dict(cal))
+    monitor = make_monitor(site, calibration_file=str(cal_path))
+    with pytest.raises(NotCalibrated, match="no active calibration"):
+        monitor.measure_conductors("span-a")
+    with pytest.raises(UnknownView):
+        monitor.measure_conductors("nowhere")
+    monitor.load_calibration_files()
+    deadline = time.monotonic() + WAIT_S
+    while "span-a" not in monitor.import_pending_calibrations():
+        assert time.monotonic() < deadline, "the calibration file was not imported"
+    answer = monitor.measure_conductors("span-a")
+    with monitor.session_factory() as session:
+        active = calibration_store.get_active_calibration(session, "span-a")
+        assert active is not None and answer["calibration_id"] == active.id
+    by_name = {c["name"]: c for c in answer["conductors"]}
+    assert set(by_name) == {"A", "B", "C"}
+    true_sag_m = {c.name: c.sag_m for c in site.pair.scene.conductors}
+    for name in ("A", "C"):  # well seen; B (straight ahead, a narrow V) may be refused
+        c = by_name[name]
+        assert c["error"] is None, c
+        assert abs(c["sag_m"] - true_sag_m[name]) <= min(0.15, 3 * c["sigma_sag_m"] + 0.05), c
+    # Staff marks on phase A only: only A is answered, fitted to the marks.
+    spec = next(c for c in site.pair.scene.conductors if c.name == "A")
+    truth = Catenary.from_sag("A", spec.A_gcs, spec.B_gcs, spec.sag_m)
+    uv = project(cal.left, truth.point_at(np.linspace(60.0, 360.0, 31)))
+    seen = (uv[:, 1] > 20) & (uv[:, 1] < 1060) & (uv[:, 0] > 20) & (uv[:, 0] < 1900)
+    marks = {"A": [(float(u), float(v)) for u, v in uv[seen][::2]]}
+    assert len(marks["A"]) >= 6
+    marked = monitor.measure_conductors("span-a", marks)
+    (a,) = marked["conductors"]
+    assert a["name"] == "A" and abs(a["sag_m"] - spec.sag_m) <= 3 * a["sigma_sag_m"] + 0.1, a

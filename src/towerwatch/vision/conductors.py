@@ -453,9 +453,12 @@ def trace_model(
 
 
 def _fit(name: str, X: Array, attachments: tuple[Array, Array] | None) -> Catenary:
-    if attachments is None:
-        return Catenary.fit(name, X)
-    return Catenary.fit(name, X, attachments[0], attachments[1])
+    try:
+        if attachments is None:
+            return Catenary.fit(name, X)
+        return Catenary.fit(name, X, attachments[0], attachments[1])
+    except InputError as exc:  # too few points, no spread, an implausible curve
+        raise RefitRefused(str(exc)) from None
 
 
 def _fit_matches(
@@ -528,7 +531,7 @@ def _fit_matches(
     if not sigma_sag <= max_sigma_sag_m:
         raise RefitRefused(
             f"conductor {name!r}: sag {cat.sag_m:.2f} m with sigma {sigma_sag:.2f} m exceeds "
-            f"the {max_sigma_sag_m:.2f} m limit"
+            f"the {max_sigma_sag_m:.2f} m limit ({int(keep.sum())} points, {rms:.2f} m RMS)"
         )
     if not rms <= max_rms_m:
         raise RefitRefused(
@@ -616,7 +619,7 @@ def fit_conductor_from_marks(
             np.asarray(attachments[0], dtype=np.float64),
             np.asarray(attachments[1], dtype=np.float64),
         )
-    min_points = 2 if att is not None else 3
+    min_points = 3  # the least a catenary fit takes (through the attachments, or free)
     return _fit_matches(name, cal, matches, att, min_points, max_sigma_sag_m, max_rms_m)
 
 
