@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import shutil
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -32,7 +32,9 @@ from towerwatch.monitoring.service import (
     MonitorError,
     MonitorService,
     MonitorStatus,
+    NotCalibrated,
     ReferenceCapture,
+    UnknownConductor,
     UnknownView,
     ViewRuntime,
 )
@@ -224,6 +226,24 @@ class FakeMonitor:
         self.queues = {view: FlaggedPoints(view, max_pending) for view in views}
         self.busy: set[str] = set()
         self.capture_error: str | None = None
+        self.conductor_error: str | None = None  # NotCalibrated from measure_conductors
+        self.conductor_calls: list[tuple[str, dict[str, Any] | None]] = []
+        self.conductor_answer: dict[str, Any] = {
+            "calibration_id": 1,
+            "measured": 1,
+            "conductors": [
+                {
+                    "name": "A",
+                    "model_sag_m": 10.0,
+                    "sag_m": 11.42,
+                    "sigma_sag_m": 0.03,
+                    "rms_m": 0.05,
+                    "points_used": 19,
+                    "refused": {"ambiguous": 9},
+                    "error": None,
+                }
+            ],
+        }
         self.daemon_error: str | None = None
         self.images: dict[str, Any] = fake_images()
         self.ptz_poses = {
@@ -310,6 +330,22 @@ class FakeMonitor:
         if self.capture_error is not None:
             raise CaptureFailed(self.capture_error)
         return ReferenceCapture(dict(self.images), dict(self.ptz_poses), datetime.now(UTC))
+
+    def measure_conductors(
+        self, view: str, marks: Mapping[str, Sequence[tuple[float, float]]] | None = None
+    ) -> dict[str, Any]:
+        """`conductor_answer` for the view (NotCalibrated / UnknownConductor / CaptureFailed
+        when `conductor_error` / an unknown mark / `capture_error` say so)."""
+        self._hold(view)
+        self.conductor_calls.append((view, None if marks is None else dict(marks)))
+        if self.capture_error is not None:
+            raise CaptureFailed(self.capture_error)
+        if self.conductor_error is not None:
+            raise NotCalibrated(self.conductor_error)
+        unknown = set(marks or {}) - {"A", "B", "C"}
+        if unknown:
+            raise UnknownConductor(f"no conductor {', '.join(sorted(unknown))} in the config")
+        return {"view": view, **self.conductor_answer}
 
     def calibration_changed(self, view: str) -> None:
         """Record the call and which calibration the daemon would load now."""

@@ -51,6 +51,7 @@ BODIES: dict[str, Any] = {
     "flag": {"left": [800.0, 420.0]},
     "cycle": {"view": VIEW},
     "markers": {"points": [{"id": "P1.1", "pole": "P1", "xyz": [0.0, 90.0, 1.0]}]},
+    "marks_a": {"marks": {"A": [[800.0, 90.0], [810.0, 80.0], [820.0, 70.0]]}},
 }
 
 ROUTES = [
@@ -78,6 +79,7 @@ ROUTES = [
         query="?force=true",
     ),
     Route("POST", "/api/v1/admin/cycles", "admin", 200, "cycle"),
+    Route("POST", "/api/v1/admin/views/{view}/conductors/fit", "admin", 200, "marks_a"),
 ]
 OPEN_ROUTES = {("GET", "/healthz")}
 

@@ -65,6 +65,7 @@ from towerwatch.monitoring.service import (
     MonitorStatus,
     NotCalibrated,
     ReferenceCapture,
+    UnknownConductor,
     UnknownView,
     ViewRuntime,
 )
@@ -350,6 +351,13 @@ class Monitor:
     ) -> dict[str, Any]:
         """The view's presets, a fresh pair, each phase's sag measured (nothing is changed)."""
         state = self._state(view)
+        phases = {c.name for c in state.context.conductors}
+        unknown = sorted(set(marks or {}) - phases)
+        if unknown:
+            raise UnknownConductor(
+                f"no conductor {', '.join(unknown)} in the config "
+                f"(it lists {', '.join(sorted(phases))})"
+            )
         if self.shutdown.is_set():
             raise CycleBusy("the daemon is stopping")
         if not state.lock.acquire(blocking=False):

@@ -31,6 +31,10 @@ class CycleBusy(MonitorError):
     """The view is in a cycle (or a reference capture) right now."""
 
 
+class UnknownConductor(MonitorError, LookupError):
+    """Marks name a phase the tower's config does not list."""
+
+
 class NotCalibrated(MonitorError):
     """The view has no usable active calibration; the message says why."""
 
@@ -119,6 +123,6 @@ class MonitorService(Protocol):
         self, view: str, marks: Mapping[str, Sequence[tuple[float, float]]] | None = None
     ) -> dict[str, Any]:
         """Each phase's sag measured at the view's presets (monitoring.conductor_check), or
-        only the marked phases from staff marks (UnknownView, CycleBusy, NotCalibrated,
-        CaptureFailed)."""
+        only the marked phases from staff marks (UnknownView, UnknownConductor, CycleBusy,
+        NotCalibrated, CaptureFailed)."""
         ...

@@ -37,11 +37,15 @@ from towerwatch.api.schemas import (
     CycleDetail,
     CycleRunRequest,
 )
+from towerwatch.formats.conductor_marks import parse_marks
+from towerwatch.geometry.errors import InputError
 from towerwatch.monitoring.service import (
     CaptureFailed,
     CycleBusy,
     MonitorError,
     MonitorService,
+    NotCalibrated,
+    UnknownConductor,
     UnknownView,
 )
 from towerwatch.storage.audit import record_audit
@@ -271,3 +275,55 @@ def run_cycle_route(
         {"view": body.view, "outcome": row.outcome},
     )
     return CycleDetail.from_row(row)
+
+
+CONDUCTOR_BODY = Body(
+    description='Optional staff marks, {"marks": {"A": [[u, v], ...]}}: left-image pixels '
+    "clicked on the line at the view's presets. Without marks every configured phase is "
+    "refitted from its configured catenary; with them, only the marked phases, from the marks.",
+    examples=[{}, {"marks": {"A": [[812.0, 96.5], [820.2, 80.1], [650.0, 91.0]]}}],
+)
+
+
+@router.post(
+    "/views/{view}/conductors/fit",
+    summary="Measure each conductor's sag at the view's presets (nothing is changed)",
+    responses={
+        404: {"description": "no view has this name"},
+        409: {"description": "the view is busy or has no usable active calibration"},
+        422: {"description": "the marks are malformed or name an unknown phase"},
+        **_NO_DAEMON,
+    },
+)
+def fit_conductors_route(
+    key: AdminKey,
+    session: SessionDep,
+    monitor: MonitorDep,
+    view: Annotated[str, Path(pattern=VIEW_NAME_PATTERN, description="view name")],
+    body: Annotated[dict[str, Any] | None, CONDUCTOR_BODY] = None,
+) -> dict[str, Any]:
+    """The domes go to the view's presets; a fresh pair, re-registered against the active
+    calibration, gives each phase's sag with its 1-sigma next to the configured one, or the
+    reason it could not be measured well enough (`sag_m` null, `error`). Staff then update
+    `sag_m` in the tower's config. Audited as "conductors.fit"."""
+    marks = None
+    if body:
+        try:
+            marks = parse_marks(body)
+        except InputError as exc:
+            raise input_error(("body", "marks"), str(exc)) from exc
+    session.commit()  # hold no database lock while the domes move and the fit runs
+    try:
+        answer = monitor.measure_conductors(view, marks)
+    except UnknownView as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {view}") from exc
+    except UnknownConductor as exc:
+        raise input_error(("body", "marks"), str(exc)) from exc
+    except (CycleBusy, NotCalibrated) as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+    except (CaptureFailed, MonitorError) as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    measured = {c["name"]: c["sag_m"] for c in answer["conductors"]}
+    record_audit(session, key.name, "conductors.fit", f"view:{view}", {"sag_m": measured})
+    logger.info("view %s: conductors measured for %s: %s", view, key.name, measured)
+    return answer
