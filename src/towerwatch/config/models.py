@@ -255,6 +255,53 @@ class CamerasConfig(_Model):
 # ---------------------------------------------------------------- views, schedule, conductors
 
 
+class PreprocessConfig(_Model):
+    """Image pre-processing of a view's capture (`vision.preprocess`): a burst of pairs per
+    cycle, each camera's burst registered (anti-shake) and averaged into one image, then
+    optionally de-fogged and de-noised. The defaults are off: one pair, as grabbed."""
+
+    frames: int = Field(
+        default=1,
+        ge=1,
+        le=16,
+        description="Pairs grabbed in a row per cycle (N); each camera's N frames are averaged "
+        "into one image, noise falling by about sqrt(N). 1: the single pair as grabbed. Cost: "
+        "N frames at the stream's frame rate to grab, and with anti_shake ~0.1 s CPU per extra "
+        "frame and camera to register (the two cameras run side by side).",
+    )
+    anti_shake: bool = Field(
+        default=True,
+        description="Register every frame of the burst to its first frame (sub-pixel "
+        "translation) before averaging, so the tower's sway does not smear the average; a "
+        "frame that does not register is left out. Off: frames averaged as grabbed.",
+    )
+    average: Literal["clipped", "mean", "median"] = Field(
+        default="clipped",
+        description="How the burst is averaged: 'clipped' (mean of the samples near the "
+        "per-pixel median: quiet and free of passers-by' ghosts), 'mean' (quietest, but a "
+        "passer-by leaves a 1/N ghost) or 'median' (robust, noisier).",
+    )
+    defog: bool = Field(
+        default=False,
+        description="De-fog (dark channel, relative to the calibration's reference frame, so "
+        "a clear frame is left nearly unchanged). Trade-off: it changes intensities while the "
+        "references stay raw, so the baseline change detector sees more change in fog and the "
+        "stereo detector measures frames it would refuse as fog, with noise amplified by 1/t; "
+        "matching accuracy does not improve (ZNCC ignores local contrast). Off by default.",
+    )
+    denoise: Literal["off", "bilateral", "nlm"] = Field(
+        default="off",
+        description="De-noise the result: 'bilateral' (~40 ms) or 'nlm' (non-local means, "
+        "~3 s per camera). It removes texture along with noise and did not help matching or "
+        "drift registration in the benchmarks; leave it 'off' for measurement.",
+    )
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the capture is changed at all (False: one pair, as grabbed)."""
+        return self.frames > 1 or self.defog or self.denoise != "off"
+
+
 class ViewConfig(_Model):
     """One view: a left and a right preset looking at one stretch of the corridor."""
 
@@ -280,6 +327,11 @@ class ViewConfig(_Model):
         default=400.0, gt=0.0, le=5000.0, description="Farthest watched distance from the tower."
     )
     enabled: bool = Field(default=True, description="Schedule cycles for this view.")
+    preprocess: PreprocessConfig = Field(
+        default_factory=PreprocessConfig,
+        description="Image pre-processing of each cycle's capture ([views.preprocess]); "
+        "default off.",
+    )
 
     @model_validator(mode="after")
     def _near_before_far(self) -> ViewConfig:
