@@ -1,10 +1,11 @@
 """One surveillance cycle of one view: presets, pair, registration, detection, rules, storage.
 
 `run_cycle` goes through the stages of DESIGN.md and times each (`stage_timings_s`: "ptz",
-"capture", "registration", "detection", "measurement", "rules", "snapshot", "storage"; a
-stage that did not run is absent). The cycle row is committed first ("running"), so a crash
-leaves a row the daemon marks interrupted at restart; everything the cycle found is written
-at the end in one transaction, so a cycle is never half-written.
+"capture", "preprocess", "registration", "detection", "measurement", "rules", "snapshot",
+"storage"; a stage that did not run is absent, "preprocess" runs only when the view's
+`[views.preprocess]` is on: see `_Run.process_burst`). The cycle row is committed first
+("running"), so a crash leaves a row the daemon marks interrupted at restart; everything the
+cycle found is written at the end in one transaction, so a cycle is never half-written.
 
 Fault mapping (`rules.DeviceFault`; the cycle then measures nothing, counts no clear cycle):
 - no active calibration -> "no_active_calibration" (the cameras are not moved);
@@ -14,7 +15,10 @@ Fault mapping (`rules.DeviceFault`; the cycle then measures nothing, counts no c
   "camera_moved"; still moving when the move timeout ends -> "camera_offline": the camera
   answers but does not carry out the command (PTZ not under our control, e.g. manual
   operation or a mechanical fault), and the view stays blind until someone looks;
-- no pair (stream down, stalled, frozen, skew too large) -> "camera_offline" of that camera;
+- no pair (stream down, stalled, frozen, skew too large), also on any pair of a
+  pre-processing burst -> "camera_offline" of that camera;
+- a burst none of whose frames but the first registers to it, one refused for moving (the
+  picture moves while the PTZ reports still) -> "camera_moved";
 - registration refused (`CameraMoved`) -> "camera_moved".
 A detector raising an expected error is logged and recorded and the others still run; the
 cycle is then "not_measured" (unless it alarms) and counts as clear for no open alarm.
@@ -52,7 +56,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from towerwatch.capture.errors import CaptureError
 from towerwatch.capture.pair import FramePair, PairGrabber
 from towerwatch.capture.registration import CameraMoved, ReferenceFrame, reregister
-from towerwatch.config.models import ThresholdsConfig, ViewConfig
+from towerwatch.config.models import PreprocessConfig, ThresholdsConfig, ViewConfig
 from towerwatch.devices.base import PTZCamera, PTZPosition, PTZStatus
 from towerwatch.devices.errors import DeviceError
 from towerwatch.devices.verify import PresetNotReached, wait_for_preset
@@ -94,16 +98,72 @@ from towerwatch.storage.forward import (
     database_unavailable,
 )
 from towerwatch.vision.epipolar import MatchParams
+from towerwatch.vision.preprocess import (
+    AverageParams,
+    DenoiseParams,
+    PreprocessParams,
+    PreprocessResult,
+    preprocess,
+)
 from towerwatch.vision.registration import RegistrationParams
 
 logger = logging.getLogger(__name__)
 
-# The keys of stage_timings_s, in order (a stage that did not run is absent).
+# The keys of stage_timings_s, in order (a stage that did not run is absent; "preprocess"
+# runs only when the view's pre-processing is on).
 STAGES: tuple[str, ...] = (
-    *("ptz", "capture", "registration", "detection"),
+    *("ptz", "capture", "preprocess", "registration", "detection"),
     *("measurement", "rules", "snapshot", "storage"),
 )
 _MAX_FAULT_TEXT = 2000
+# The next pair of a burst: frames newer than the previous pair's newer frame by this much.
+_NEXT_FRAME_S = 1e-3
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """The capture's pre-processing (`vision.preprocess`): `frames` synchronized pairs grabbed
+    in a row, each camera's burst made into one image by `params` (see `preprocessing_of`)."""
+
+    frames: int = 1  # 1 (and neither defog nor denoise): the first pair as grabbed
+    params: PreprocessParams = PreprocessParams()  # anti-shake + clipped averaging
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.frames <= 64:
+            raise ValueError(f"Preprocessing.frames must be 1..64, got {self.frames!r}")
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the pair is changed at all."""
+        return self.frames > 1 or self.params.defog or self.params.denoise
+
+
+def preprocessing_of(cfg: PreprocessConfig) -> Preprocessing:
+    """A view's `[views.preprocess]` table as the cycle's Preprocessing."""
+    return Preprocessing(
+        frames=cfg.frames,
+        params=PreprocessParams(
+            average_frames=True,
+            anti_shake=cfg.anti_shake,
+            defog=cfg.defog,
+            denoise=cfg.denoise != "off",
+            average=AverageParams(method=cfg.average),
+            noise=DenoiseParams(method="nlm" if cfg.denoise == "nlm" else "bilateral"),
+        ),
+    )
+
+
+@dataclass(frozen=True)
+class Preprocessed:
+    """What pre-processing made of one camera's burst (`CycleOutcome.preprocessed`)."""
+
+    frames: int  # grabbed
+    used: tuple[int, ...]  # burst indices averaged into the image (0: the first pair's frame)
+    refused: tuple[tuple[int, str], ...]  # (index, reason) left out by anti-shake
+    noise_sigma: float  # estimated sensor noise of one frame, grey levels
+    output_noise_sigma: float  # expected noise of the image (before denoise)
+    moved: tuple[int, ...] = ()  # refused indices whose shift exceeded max_shift_px
+    note: str | None = None  # why the first frame went out unprocessed, when it did
 
 
 @dataclass(frozen=True)
@@ -126,6 +186,8 @@ class CycleParams:
     rules: RuleParams = RuleParams()
     registration: RegistrationParams | None = None  # None: vision.registration defaults
     match: MatchParams | None = None  # None: vision.epipolar defaults
+    # The capture's pre-processing; the runtime sets it per view from [views.preprocess].
+    preprocess: Preprocessing = Preprocessing()
 
     def __post_init__(self) -> None:
         positive = {
@@ -272,6 +334,7 @@ class CycleOutcome:
     snapshot_path: str | None = None
     resolved_alarms: tuple[int, ...] = ()
     queued: bool = False  # the database was away: the results wait in the spool
+    preprocessed: dict[str, Preprocessed] = field(default_factory=dict)  # per side, when on
 
 
 class _Interrupted(Exception):
@@ -302,6 +365,8 @@ class _Run:
         self.faults: list[DeviceFault] = []
         self.poses: dict[str, dict[str, float]] = {}
         self.pair: FramePair | None = None
+        self.burst: list[FramePair] = []  # the pairs grabbed (one unless pre-processing)
+        self.preprocessed: dict[str, Preprocessed] = {}
         self.calibration: StereoCalibration | None = None  # drift-corrected
         self.residual_px: float | None = None
         self.R_delta: dict[str, NDArray[np.float64]] = {}
@@ -388,14 +453,116 @@ class _Run:
         return None
 
     def capture(self, after_mono: float) -> None:
-        """A synchronized pair captured after both presets settled."""
+        """A synchronized pair captured after both presets settled; with pre-processing,
+        `frames` pairs in a row, each captured after the previous one. A capture error on
+        any of them is camera_offline, as for the single pair (nothing is measured)."""
         p = self.params
+        after = after_mono
+        burst: list[FramePair] = []
         try:
-            self.pair = self.ctx.grabber.grab_pair(
-                after_mono, max_skew_s=p.max_skew_s, timeout_s=p.grab_timeout_s
-            )
+            for _ in range(p.preprocess.frames):
+                if burst and self.shutdown.is_set():
+                    raise _Interrupted("capture")
+                pair = self.ctx.grabber.grab_pair(
+                    after, max_skew_s=p.max_skew_s, timeout_s=p.grab_timeout_s
+                )
+                burst.append(pair)
+                after = max(pair.left.t_mono, pair.right.t_mono) + _NEXT_FRAME_S
         except CaptureError as exc:
             self.fault("camera_offline", str(exc), self._side_of(exc.camera))
+            return
+        self.burst = burst
+        self.pair = burst[0]
+
+    def process_burst(self, active: ActiveCalibration) -> None:
+        """Each camera's burst made into one image (`vision.preprocess`, both sides at once);
+        the pair keeps the first pair's times, skew and frame numbers.
+
+        Anti-shake registers the burst to its first frame, not to the calibration's reference
+        frame: the image then keeps the geometry of the first pair (the capture whose times
+        are recorded), and the drift re-registration against the reference still judges, as
+        for a single grab, whether the camera moved since calibration. A frame that does not
+        register is left out. When no frame but the first registers and one of them was
+        refused for moving (beyond `ShiftParams.max_shift_px`), the picture moved during the
+        burst while the PTZ head reported it still: the mount shakes or the camera was
+        knocked, and the cycle treats it as it treats a view that no longer matches its
+        reference, camera_moved (nothing measured, a device alarm). Refusals for low
+        correlation or no convergence (noise, a changing view) leave the first frame alone,
+        which is the single grab the cycle would have used without pre-processing; so does a
+        burst `preprocess` refuses as input (a blank frame), for the detectors to refuse by
+        name as they do today.
+        """
+        pp = self.params.preprocess
+        first = self.burst[0]
+        with ThreadPoolExecutor(2, thread_name_prefix=f"pre-{self.name}") as pool:
+            futures = {
+                side: pool.submit(
+                    self._preprocess_side,
+                    [getattr(pair, side).image for pair in self.burst],
+                    active.references[side].image,
+                    pp.params,
+                )
+                for side in SIDES
+            }
+        self.burst = []  # the frames are no longer needed (16 pairs are ~200 MB)
+        images: dict[str, NDArray[np.uint8] | None] = {}
+        for side, fut in futures.items():
+            result, done = fut.result()
+            self.preprocessed[side] = done
+            images[side] = result.image if result is not None else None
+            if done.note is not None:
+                logger.warning("view %s: %s burst used as grabbed: %s", self.name, side, done.note)
+            if done.refused:
+                logger.warning(
+                    "view %s: %s: %d of %d frames of the burst left out: %s",
+                    self.name,
+                    side,
+                    len(done.refused),
+                    done.frames,
+                    "; ".join(f"frame {i}: {r}" for i, r in done.refused),
+                )
+            if done.frames > 1 and done.used == (0,) and done.moved:
+                self.fault(
+                    "camera_moved",
+                    f"the picture moved during the {done.frames}-frame burst while the PTZ "
+                    "reported it still (the mount shakes, or the camera was knocked): "
+                    + "; ".join(f"frame {i}: {r}" for i, r in done.refused if i in done.moved),
+                    side,
+                )
+        if self.faults:
+            return
+        left, right = images["left"], images["right"]
+        self.pair = replace(
+            first,
+            left=first.left if left is None else replace(first.left, image=left),
+            right=first.right if right is None else replace(first.right, image=right),
+        )
+
+    @staticmethod
+    def _preprocess_side(
+        frames: list[NDArray[np.uint8]], reference: NDArray[np.uint8], params: PreprocessParams
+    ) -> tuple[PreprocessResult | None, Preprocessed]:
+        """One camera's burst pre-processed; (None, why) when `preprocess` refuses the input."""
+        clear = reference if reference.shape == frames[0].shape else None
+        try:
+            result = preprocess(frames, params, clear_reference=clear)
+        except ValueError as exc:  # a blank or odd frame: the first frame goes out as grabbed
+            return None, Preprocessed(len(frames), (0,), (), math.nan, math.nan, note=str(exc))
+        limit = params.shift.max_shift_px
+        tried = result.shifts if len(result.shifts) == len(frames) else ()  # index order
+        moved = tuple(
+            i
+            for i, shift in enumerate(tried)
+            if not shift.ok and not math.hypot(*shift.shift_px) <= limit
+        )
+        return result, Preprocessed(
+            len(frames),
+            result.used,
+            result.refused,
+            result.noise_sigma,
+            result.output_noise_sigma,
+            moved,
+        )
 
     def register(self, active: ActiveCalibration, pair: FramePair) -> None:
         """Drift-correct both cameras against the references; CameraMoved -> camera_moved."""
@@ -523,6 +690,11 @@ class _Run:
             self.capture(settled_mono)
         if self.faults or self.pair is None:
             return
+        if self.params.preprocess.enabled:
+            with self.stage("preprocess"):
+                self.process_burst(active)
+            if self.faults:
+                return
         with self.stage("registration"):
             self.register(active, self.pair)
         if self.faults or self.calibration is None:
@@ -690,6 +862,7 @@ class _Run:
             snapshot_path=self.snapshot_path,
             resolved_alarms=tuple(resolved),
             queued=queued,
+            preprocessed=dict(self.preprocessed),
         )
 
     def finish_interrupted(self, cycle_id: int | None, why: str) -> CycleOutcome:

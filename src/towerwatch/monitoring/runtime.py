@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,7 @@ from towerwatch.monitoring.cycle import (
     CycleParams,
     ViewContext,
     load_active_calibration,
+    preprocessing_of,
     run_cycle,
 )
 from towerwatch.monitoring.detector import Candidate, Detector, FlaggedPoints
@@ -199,7 +200,8 @@ class Monitor:
                 detectors=detectors,
                 session_factory=session_factory,
                 data_dir=self.data_dir,
-                params=params,
+                # The view's [views.preprocess] decides its capture, whatever params held.
+                params=replace(params, preprocess=preprocessing_of(view.preprocess)),
                 store=store,
             )
             self._views[view.name] = _ViewState(view, flagged, context)
