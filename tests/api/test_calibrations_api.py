@@ -21,11 +21,8 @@ from api_fakes import (
     FakeMonitor,
     auth,
     count_rows,
-    database_copy,
     fake_images,
     good_survey,
-    migrate_template,
-    seed_keys,
 )
 from fastapi.testclient import TestClient
 from sqlalchemy import select
@@ -49,22 +46,6 @@ from towerwatch.storage.models import Audit, Calibration
 UPLOAD = "/api/v1/admin/calibrations"
 LIST = "/api/v1/calibrations"
 VIEW = "span12"
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return migrate_template(tmp_path_factory.mktemp("calibrations"))
-
-
-@pytest.fixture
-def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
-    with database_copy(template_db, tmp_path) as f:
-        yield f
-
-
-@pytest.fixture
-def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
-    return seed_keys(factory)
 
 
 @pytest.fixture

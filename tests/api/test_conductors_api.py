@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_fakes import CURSOR_KEY, FakeMonitor, auth, database_copy, migrate_template, seed_keys
+from api_fakes import CURSOR_KEY, FakeMonitor, auth
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
@@ -21,22 +21,6 @@ from towerwatch.storage.models import Audit
 
 VIEW = "span12"
 FIT = f"/api/v1/admin/views/{VIEW}/conductors/fit"
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return migrate_template(tmp_path_factory.mktemp("conductors"))
-
-
-@pytest.fixture
-def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
-    with database_copy(template_db, tmp_path) as f:
-        yield f
-
-
-@pytest.fixture
-def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
-    return seed_keys(factory)
 
 
 @pytest.fixture

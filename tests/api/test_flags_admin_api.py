@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -12,9 +11,6 @@ from api_fakes import (
     FakeMonitor,
     auth,
     count_rows,
-    database_copy,
-    migrate_template,
-    seed_keys,
 )
 from fastapi.testclient import TestClient
 from sqlalchemy import select
@@ -26,22 +22,6 @@ from towerwatch.storage.models import ApiKey, Audit, Cycle
 VIEW = "span12"
 FLAGS = f"/api/v1/views/{VIEW}/flags"
 RUN = "/api/v1/admin/cycles"
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return migrate_template(tmp_path_factory.mktemp("flags"))
-
-
-@pytest.fixture
-def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
-    with database_copy(template_db, tmp_path) as f:
-        yield f
-
-
-@pytest.fixture
-def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
-    return seed_keys(factory)
 
 
 @pytest.fixture

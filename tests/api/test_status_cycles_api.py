@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
 
@@ -14,9 +13,6 @@ from api_fakes import (
     FakeMonitor,
     add_cycle,
     auth,
-    database_copy,
-    migrate_template,
-    seed_keys,
 )
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
@@ -28,22 +24,6 @@ from towerwatch.storage.cycles import start_cycle
 
 STATUS = "/api/v1/status"
 CYCLES = "/api/v1/cycles"
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return migrate_template(tmp_path_factory.mktemp("status"))
-
-
-@pytest.fixture
-def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
-    with database_copy(template_db, tmp_path) as f:
-        yield f
-
-
-@pytest.fixture
-def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
-    return seed_keys(factory)
 
 
 @pytest.fixture
