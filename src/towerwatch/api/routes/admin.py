@@ -4,6 +4,8 @@ fresh reference frames, run a cycle now."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, HTTPException, Path, Query, status
@@ -80,6 +82,19 @@ SURVEY_BODY = Body(
         }
     ],
 )
+
+
+@contextmanager
+def _daemon_answers(view: str) -> Iterator[None]:
+    """The daemon's refusals of a view request as HTTP: unknown view 404, busy 409, else 503."""
+    try:
+        yield
+    except UnknownView as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {view}") from exc
+    except CycleBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+    except MonitorError as exc:  # CaptureFailed among them: the cameras could not deliver
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
 
 
 def _upload_view(view: str | None, monitor: MonitorService | None) -> str:
@@ -171,18 +186,13 @@ def propose_survey_route(
     target_view = _upload_view(view, monitor)
     nominal = body.get("nominal")
     markers = {k: v for k, v in body.items() if k != "nominal"}
-    try:
-        return propose_from_cameras(session, monitor, target_view, markers, nominal, key.name)
-    except ProposalRefused as exc:
-        raise input_error(("body",), str(exc)) from exc
-    except NoNominalCameras as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    except UnknownView as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {target_view}") from exc
-    except CycleBusy as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
-    except (CaptureFailed, MonitorError) as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    with _daemon_answers(target_view):
+        try:
+            return propose_from_cameras(session, monitor, target_view, markers, nominal, key.name)
+        except ProposalRefused as exc:
+            raise input_error(("body",), str(exc)) from exc
+        except NoNominalCameras as exc:
+            raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
 @router.post(
@@ -255,14 +265,8 @@ def run_cycle_route(
 ) -> CycleDetail:
     """The finished cycle with its measurements; audited as "cycle.run"."""
     session.commit()  # hold no database lock while the cycle writes from its own thread
-    try:
+    with _daemon_answers(body.view):
         cycle_id = monitor.run_cycle_now(body.view)
-    except UnknownView as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {body.view}") from exc
-    except CycleBusy as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
-    except MonitorError as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
     row = get_cycle(session, cycle_id)
     if row is None:
         logger.error("view %s: the daemon ran cycle %d but it is not stored", body.view, cycle_id)
@@ -313,16 +317,13 @@ def fit_conductors_route(
         except InputError as exc:
             raise input_error(("body", "marks"), str(exc)) from exc
     session.commit()  # hold no database lock while the domes move and the fit runs
-    try:
-        answer = monitor.measure_conductors(view, marks)
-    except UnknownView as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {view}") from exc
-    except UnknownConductor as exc:
-        raise input_error(("body", "marks"), str(exc)) from exc
-    except (CycleBusy, NotCalibrated) as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
-    except (CaptureFailed, MonitorError) as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    with _daemon_answers(view):
+        try:
+            answer = monitor.measure_conductors(view, marks)
+        except UnknownConductor as exc:
+            raise input_error(("body", "marks"), str(exc)) from exc
+        except NotCalibrated as exc:
+            raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     measured = {c["name"]: c["sag_m"] for c in answer["conductors"]}
     record_audit(session, key.name, "conductors.fit", f"view:{view}", {"sag_m": measured})
     logger.info("view %s: conductors measured for %s: %s", view, key.name, measured)
