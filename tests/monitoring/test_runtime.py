@@ -414,6 +414,8 @@ def test_the_conductors_are_measured_at_the_presets_against_the_active_calibrati
     for side in SIDES:
         site.pair.cameras[side].ptz._sigma = 0.0
         site.pair.cameras[side].ptz.goto_preset("1")
+    # An earlier test may have left a head elsewhere: read the poses once both stand still.
+    time.sleep(max(site.pair.cameras[side].ptz.settle_time_s() for side in SIDES) + 0.05)
     try:
         _measure_conductors_at_presets(site, make_monitor, tmp_path)
     finally:
