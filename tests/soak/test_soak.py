@@ -136,6 +136,11 @@ RSS_TRIM_GROWTH_MAX = 0.10
 # so only a gross leak guard here.
 RSS_GROWTH_MAX = 0.25
 FD_GROWTH_MAX = 4
+# Decoded frames the readers may hold at once: each one's latest and the one in decoding,
+# and a pair the cycle just let go of; a leak of frames would pass this within a few cycles.
+FRAMES_HELD_MAX = 8  # seen: 0-4 per sample over 160 cycles
+FRAME_MIN_BYTES = 1 << 20  # a decoded frame: 6 MB at 1920x1080 BGR
+READER_FILE = str(Path("towerwatch") / "capture" / "rtsp_reader.py")
 
 # Kind -> the device fault code its cycles must record (camera faults).
 CAMERA_FAULTS = {
@@ -386,7 +391,13 @@ def _status() -> dict[str, str]:
 def resources(sample: bool = False) -> dict[str, int]:
     """This process's RSS (kB), open file descriptors and OS threads. With `sample`, also
     the live Python heap (kB traced by tracemalloc after a full collection, the soak's own
-    log left out) and the RSS once glibc returned its free pages (malloc_trim)."""
+    log left out) and the RSS once glibc returned its free pages (malloc_trim).
+
+    Decoded frames the RTSP readers hold at that moment (their latest frame and the one
+    being decoded: 6 MB each, 0-3 of them at any sample) are counted apart, as
+    `frames_held`, and left out of the heap and RSS figures: one frame more or less in
+    flight moved a 10-cycle median of the heap by 19 % (a 300-cycle run "grew" 38 %). The
+    count has its own bound, so a leak of frames still shows."""
     status = _status()
     out = {
         "rss_kb": int(status["VmRSS"].split()[0]),
@@ -395,15 +406,24 @@ def resources(sample: bool = False) -> dict[str, int]:
     }
     if sample:
         gc.collect()  # garbage in reference cycles is not a leak (a frame pair may wait)
+        frames_kb = 0
         if tracemalloc.is_tracing():
             ours = [tracemalloc.Filter(False, __file__), tracemalloc.Filter(False, "*tracemalloc*")]
             traces = tracemalloc.take_snapshot().filter_traces(ours)
-            out["py_kb"] = sum(st.size for st in traces.statistics("filename")) // 1024
+            frames = [
+                t
+                for t in traces.traces
+                if t.size >= FRAME_MIN_BYTES and t.traceback[0].filename.endswith(READER_FILE)
+            ]
+            frames_kb = sum(t.size for t in frames) // 1024
+            out["frames_held"] = len(frames)
+            out["py_kb"] = sum(st.size for st in traces.statistics("filename")) // 1024 - frames_kb
+        out["rss_kb"] -= frames_kb
         try:
             ctypes.CDLL("libc.so.6").malloc_trim(0)
         except (OSError, AttributeError):  # not glibc: the raw figure stands
             pass
-        out["rss_trim_kb"] = int(_status()["VmRSS"].split()[0])
+        out["rss_trim_kb"] = int(_status()["VmRSS"].split()[0]) - frames_kb
     return out
 
 
@@ -956,6 +976,9 @@ def check_resources(result: SoakResult) -> list[str]:
         problems.append(f"open fds grew: {f}; at the end {result.fd_kinds}")
     if f["end"]["threads"] - f["base"]["threads"] > 2:
         problems.append(f"threads grew: {f}")
+    held = [g.res["frames_held"] for g in result.logs if "frames_held" in g.res]
+    if held and max(held) > FRAMES_HELD_MAX:
+        problems.append(f"decoded frames held: up to {max(held)} (limit {FRAMES_HELD_MAX})")
     return problems
 
 
