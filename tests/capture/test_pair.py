@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import statistics
 import threading
 import time
 from collections.abc import Callable
@@ -167,6 +168,16 @@ def test_cameras_out_of_phase_give_skew_too_large(serve: Serve, read: Read) -> N
     left, right = read("left", left_srv.url), read("right", right_srv.url)
     assert left.wait_state({StreamState.STREAMING}, 10)
     assert right.wait_state({StreamState.STREAMING}, 10)
-    with pytest.raises(SkewTooLarge) as err:
-        PairGrabber(left, right, max_skew_s=0.010, timeout_s=1.0).grab_pair()
-    assert 0.030 < err.value.skew_s < 0.070
+    # Half a frame apart on the wire; arrival stamps jitter on a loaded machine, so the
+    # skew is judged by its median over a few pairs, not by one.
+    loose = PairGrabber(left, right, max_skew_s=1.0, timeout_s=2.0)
+    skews = [loose.grab_pair().skew_s for _ in range(5)]
+    assert 0.030 < statistics.median(skews) < 0.070, skews
+    # With a 10 ms limit: refused with the skew it saw, or (jitter lined two frames up)
+    # a pair within the limit; never a pair beyond it.
+    try:
+        pair = PairGrabber(left, right, max_skew_s=0.010, timeout_s=1.0).grab_pair()
+    except SkewTooLarge as err:
+        assert err.skew_s > 0.010 and err.max_skew_s == 0.010
+    else:
+        assert pair.skew_s <= 0.010

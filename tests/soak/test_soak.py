@@ -408,7 +408,15 @@ def resources(sample: bool = False) -> dict[str, int]:
         gc.collect()  # garbage in reference cycles is not a leak (a frame pair may wait)
         frames_kb = 0
         if tracemalloc.is_tracing():
-            ours = [tracemalloc.Filter(False, __file__), tracemalloc.Filter(False, "*tracemalloc*")]
+            # Left out: the soak's own log, and the log records pytest's capture keeps for
+            # the fixture's whole setup (thousands of fault warnings; a daemon's go to
+            # journald). Neither is the daemon's memory.
+            ours = [
+                tracemalloc.Filter(False, __file__),
+                tracemalloc.Filter(False, "*tracemalloc*"),
+                tracemalloc.Filter(False, logging.__file__),
+                tracemalloc.Filter(False, "*/_pytest/*"),
+            ]
             traces = tracemalloc.take_snapshot().filter_traces(ours)
             frames = [
                 t
@@ -541,7 +549,12 @@ def run_soak(
     plan = make_plan(cycles, seed)
     say = progress or (lambda _msg: None)
     tally = LogTally()
-    logging.getLogger("towerwatch").addHandler(tally)
+    ours = logging.getLogger("towerwatch")
+    ours.addHandler(tally)
+    # Not on to the root logger: pytest's capture would keep every record of the fixture's
+    # setup, with the tracebacks of logged exceptions and the frames they reference (up to
+    # 10 decoded frames held at a sample), which is the test's memory, not the daemon's.
+    propagate, ours.propagate = ours.propagate, False
     sim = SimProcess()
     t_start = time.monotonic()
     try:
@@ -562,7 +575,8 @@ def run_soak(
             engine.dispose()
             rig.stop()
     finally:
-        logging.getLogger("towerwatch").removeHandler(tally)
+        ours.removeHandler(tally)
+        ours.propagate = propagate
         sim.stop()
     return SoakResult(
         plan,
