@@ -4,7 +4,6 @@ snapshots confined to data_dir."""
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
 
@@ -16,7 +15,6 @@ from api_fakes import (
     add_cycle,
     auth,
     database_copy,
-    migrate_template,
     seed_keys,
 )
 from fastapi.testclient import TestClient
@@ -35,22 +33,6 @@ from towerwatch.storage.alarms import (
 from towerwatch.storage.models import Alarm
 
 METRICS = "/metrics"
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return migrate_template(tmp_path_factory.mktemp("metrics"))
-
-
-@pytest.fixture
-def factory(template_db: Path, tmp_path: Path) -> Iterator[sessionmaker[Session]]:
-    with database_copy(template_db, tmp_path) as f:
-        yield f
-
-
-@pytest.fixture
-def tokens(factory: sessionmaker[Session]) -> dict[str, str]:
-    return seed_keys(factory)
 
 
 @pytest.fixture

@@ -360,24 +360,17 @@ class Monitor:
                 f"no conductor {', '.join(unknown)} in the config "
                 f"(it lists {', '.join(sorted(phases))})"
             )
-        if self.shutdown.is_set():
-            raise CycleBusy("the daemon is stopping")
-        if not state.lock.acquire(blocking=False):
-            raise CycleBusy(f"view {view} is in a cycle or a reference capture")
-        try:
-            with self._hold_cameras(view):
-                active = self._current_calibration(state)
-                if active is None:
-                    raise NotCalibrated(
-                        state.calibration_problem or f"view {view} has no active calibration"
-                    )
-                try:
-                    self._goto_presets(state.config)
-                except (DeviceError, ValueError) as exc:  # ValueError: a bad preset id
-                    raise CaptureFailed(f"view {view}: {self._scrub(str(exc))}") from None
-                capture = self._capture(view)
-        finally:
-            state.lock.release()
+        with self._view_at_work(state):
+            active = self._current_calibration(state)
+            if active is None:
+                raise NotCalibrated(
+                    state.calibration_problem or f"view {view} has no active calibration"
+                )
+            try:
+                self._goto_presets(state.config)
+            except (DeviceError, ValueError) as exc:  # ValueError: a bad preset id
+                raise CaptureFailed(f"view {view}: {self._scrub(str(exc))}") from None
+            capture = self._capture(view)
         # The fit runs with the cameras and the view free: it is CPU only.
         return measure_view_conductors(
             view, capture, active, state.context.conductors, marks, self.params.registration
@@ -388,24 +381,17 @@ class Monitor:
     def run_view_cycle(self, view: str, trigger: str = "schedule") -> CycleOutcome:
         """One cycle of the view (CycleBusy when the view is busy or the daemon stops)."""
         state = self._state(view)
-        if self.shutdown.is_set():
-            raise CycleBusy("the daemon is stopping")
-        if not state.lock.acquire(blocking=False):
-            raise CycleBusy(f"view {view} is in a cycle or a reference capture")
-        try:
-            with self._hold_cameras(view):
-                if state.calibration_file is not None:
-                    self._import_if_needed(state)
-                active = self._current_calibration(state)
-                outcome = run_cycle(
-                    state.context,
-                    active,
-                    trigger=trigger,
-                    shutdown=self.shutdown,
-                    calibration_problem=state.calibration_problem,
-                )
-        finally:
-            state.lock.release()
+        with self._view_at_work(state):
+            if state.calibration_file is not None:
+                self._import_if_needed(state)
+            active = self._current_calibration(state)
+            outcome = run_cycle(
+                state.context,
+                active,
+                trigger=trigger,
+                shutdown=self.shutdown,
+                calibration_problem=state.calibration_problem,
+            )
         logger.info(
             "view %s: cycle %s (%s) %s%s%s",
             view,
@@ -467,6 +453,20 @@ class Monitor:
         for secret in self._secrets:
             text = text.replace(secret, "***")
         return text
+
+    @contextmanager
+    def _view_at_work(self, state: _ViewState) -> Iterator[None]:
+        """The view's lock (CycleBusy if taken or the daemon stops), then the domes."""
+        view = state.config.name
+        if self.shutdown.is_set():
+            raise CycleBusy("the daemon is stopping")
+        if not state.lock.acquire(blocking=False):
+            raise CycleBusy(f"view {view} is in a cycle or a reference capture")
+        try:
+            with self._hold_cameras(view):
+                yield
+        finally:
+            state.lock.release()
 
     @contextmanager
     def _hold_cameras(self, view: str) -> Iterator[None]:
