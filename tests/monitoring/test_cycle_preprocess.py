@@ -37,7 +37,7 @@ from towerwatch.monitoring.cycle import (
 from towerwatch.monitoring.detector import Candidate, DetectionInput
 from towerwatch.sim.optics import camera_at
 from towerwatch.storage.models import Alarm, Cycle, Measurement
-from towerwatch.vision.preprocess import average_frames, register_frame
+from towerwatch.vision.preprocess import average_frames, register_frame, warp_to_reference
 
 SIDES = ("left", "right")
 BURST = 4
@@ -181,14 +181,25 @@ def _patch(image: np.ndarray) -> np.ndarray:
     return image[h // 2 - 256 : h // 2 + 256, w // 2 - 256 : w // 2 + 256].astype(np.float64)
 
 
-def _later_frames(rig: Rig, last: FramePair, n: int) -> dict[str, list[np.ndarray]]:
-    """n more frames per camera after `last`, at the same pose (landings are exact)."""
+def _later_frames(
+    rig: Rig, last: FramePair, n: int, onto: FramePair
+) -> dict[str, list[np.ndarray]]:
+    """n more frames per camera after `last`, lined up on `onto`'s pictures.
+
+    Landings are exact, but under load the burst's first frame can still be one encoded a
+    moment before the dome came to rest (its arrival, not its capture, is after the settle);
+    a sub-pixel offset would read as noise of 10-20 grey levels on the patch's edges."""
     out: dict[str, list[np.ndarray]] = {side: [] for side in SIDES}
     pair = last
     for _ in range(n):
         pair = rig.grabber.grab_pair(max(pair.left.t_mono, pair.right.t_mono) + 1e-3)
         for side in SIDES:
-            out[side].append(getattr(pair, side).image)
+            image = getattr(pair, side).image
+            shift = register_frame(getattr(onto, side).image, image)
+            assert shift.ok, (side, shift)
+            if math.hypot(*shift.shift_px) > 0.05:
+                image = warp_to_reference(image, shift)
+            out[side].append(image)
     return out
 
 
@@ -262,7 +273,7 @@ def test_a_burst_of_four_pairs_is_grabbed_in_a_row_and_averages_the_noise_down(
     out = run_cycle(_context(rig, grabber, _params(frames=BURST), seen), active)
     assert out.outcome == "clear", out.fault
     assert grabber.calls == BURST and len(grabber.pairs) == BURST
-    later = _later_frames(rig, grabber.pairs[-1], 6)
+    later = _later_frames(rig, grabber.pairs[-1], 6, onto=grabber.pairs[0])
     # Each pair was captured after the one before: BURST distinct frames per camera.
     for side in SIDES:
         t = [getattr(p, side).t_mono for p in grabber.pairs]
@@ -294,7 +305,8 @@ def test_a_burst_of_four_pairs_is_grabbed_in_a_row_and_averages_the_noise_down(
         image = getattr(used, side).image
         assert image.shape == raw.shape and not np.array_equal(image, raw)
         # Noise falls by about sqrt(N) (clipped mean: 1.10 / 2.02 = 0.54 at N = 4 in the
-        # benchmark), measured against frames grabbed independently after the cycle.
+        # benchmark), measured against frames grabbed independently after the cycle and
+        # lined up on the burst's first (the one the average is registered to).
         sigma_raw, sigma_out = (_temporal_noise(x, later[side]) for x in (raw, image))
         assert 1.0 < sigma_raw < 3.0, sigma_raw  # the sim's noise 2, after JPEG
         ratio = sigma_out / sigma_raw
