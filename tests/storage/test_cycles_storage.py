@@ -1,5 +1,6 @@
 """Cycle storage on SQLite and PostgreSQL: start/finish once, interruption, keyset listing,
-last cycle per view, open clearance positions, and migration 0001 -> 0002 -> 0001."""
+last cycle per view, open clearance positions, migration 0001 -> head -> 0001, and 0003 ->
+0004 (the preprocess column) -> 0003 around an existing cycle."""
 
 from __future__ import annotations
 
@@ -56,6 +57,16 @@ def _record(outcome: str = "clear", finished: datetime = T0 + timedelta(seconds=
         stage_timings_s={"ptz": 4.1, "pair": 0.2, "detect": 0.05},
         snapshot_path="snapshots/v1/2025-06-01/cycle-1.jpg",
         detections=2,
+        preprocess={
+            "left": {
+                "frames": 4,
+                "used": [0, 1, 3],
+                "refused": [{"index": 2, "reason": "shift 60.0 px > 8 px"}],
+                "moved": [2],
+                "note": None,
+            },
+            "right": {"frames": 4, "used": [0, 1, 2, 3], "refused": [], "moved": [], "note": None},
+        },
     )
 
 
@@ -102,6 +113,14 @@ def test_start_then_finish_writes_every_field(session: Session) -> None:
     assert row.finished is not None and row.finished.tzinfo is not None
 
 
+def test_preprocess_is_null_when_off(session: Session) -> None:
+    cycle = start_cycle(session, "v1", None, T0)
+    finish_cycle(session, cycle.id, replace(_record(), preprocess=None))
+    session.expire_all()
+    row = session.get(Cycle, cycle.id)
+    assert row is not None and row.preprocess is None
+
+
 def test_interrupted_outcome_gives_interrupted_state(session: Session) -> None:
     cycle = start_cycle(session, "v1", None, T0)
     finish_cycle(session, cycle.id, _record("interrupted"))
@@ -129,6 +148,7 @@ def test_a_cycle_is_written_once(session: Session) -> None:
         ({"registration_residual_px": -1.0}, "registration_residual_px must be >= 0"),
         ({"stage_timings_s": {"pair": math.inf}}, "stage_timings_s"),
         ({"ptz_poses": {"left": {"pan_deg": math.nan}}}, "ptz_poses is not storable"),
+        ({"preprocess": {"left": {"frames": object()}}}, "preprocess is not storable"),
         ({"detections": -1}, "detections must be >= 0"),
         ({"snapshot_path": "/var/lib/x.jpg"}, "must be relative"),
         ({"snapshot_path": "snapshots/../../x.jpg"}, "must not contain"),
@@ -389,6 +409,85 @@ def test_migrations_0001_to_head_and_back_keep_data(
                     text("INSERT INTO cycles (view, started, state) VALUES ('v', :t, 'bogus')"),
                     {"t": T0.replace(tzinfo=None)},
                 )
+        finally:
+            eng.dispose()
+        migrate.upgrade(url)
+        assert migrate.current_revision(url) == migrate.head_revision()
+
+
+# -- migration 0003 -> 0004 -> 0003 (cycles.preprocess) ---------------------------------------
+
+
+def test_migration_0004_adds_preprocess_and_keeps_existing_cycles(
+    fresh_database: Callable[[], AbstractContextManager[str]],
+) -> None:
+    with fresh_database() as url:
+        migrate.upgrade(url, "0003")
+        assert "preprocess" not in _columns(url, "cycles")
+        eng = make_engine(url)
+        try:
+            with eng.begin() as conn:
+                conn.execute(
+                    text(
+                        "INSERT INTO cycles (view, started, state, outcome, skew_s,"
+                        " stage_timings_s, report_uid) VALUES ('v1', :t, 'done', 'clear', 0.01,"
+                        " :timings, 'uid-1')"
+                    ),
+                    {"t": T0.replace(tzinfo=None), "timings": '{"capture": 0.2}'},
+                )
+                cycle_id = conn.execute(text("SELECT max(id) FROM cycles")).scalar_one()
+                conn.execute(
+                    text(
+                        "INSERT INTO measurements (cycle_id, measured_at, x_gcs, y_gcs, z_gcs,"
+                        " height_m) VALUES (:c, :t, 1, 2, 3, 3)"
+                    ),
+                    {"c": cycle_id, "t": T0.replace(tzinfo=None)},
+                )
+        finally:
+            eng.dispose()
+
+        migrate.upgrade(url, "0004")
+        assert migrate.current_revision(url) == "0004"
+        assert "preprocess" in _columns(url, "cycles")
+        eng = make_engine(url)
+        try:
+            with Session(eng) as s:
+                old = s.get(Cycle, cycle_id)
+                assert old is not None
+                assert (old.view, old.outcome, old.skew_s, old.report_uid) == (
+                    "v1",
+                    "clear",
+                    0.01,
+                    "uid-1",
+                )
+                assert old.stage_timings_s == {"capture": 0.2} and old.preprocess is None
+                assert len(old.measurements) == 1
+                # The new column takes a record (JSONB on PostgreSQL).
+                new = start_cycle(s, "v1", None, T0)
+                finish_cycle(s, new.id, _record())
+                s.commit()
+                new_id = new.id
+            with Session(eng) as s:
+                stored = s.get(Cycle, new_id)
+                assert stored is not None and stored.preprocess == _record().preprocess
+            with eng.connect() as conn:
+                diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+                assert diffs == [], f"migration and models differ: {diffs}"
+        finally:
+            eng.dispose()
+
+        migrate.downgrade(url, "0003")
+        assert migrate.current_revision(url) == "0003"
+        assert "preprocess" not in _columns(url, "cycles")
+        eng = make_engine(url)
+        try:
+            with eng.connect() as conn:
+                rows = conn.execute(text("SELECT id, view, outcome FROM cycles ORDER BY id"))
+                assert rows.all() == [(cycle_id, "v1", "clear"), (new_id, "v1", "clear")]
+                # SQLite must not have copied the table: DROP TABLE would cascade-delete these.
+                assert conn.execute(text("SELECT count(*) FROM measurements")).scalar() == 1
+                indexes = {i["name"] for i in inspect(conn).get_indexes("cycles")}
+                assert {"ux_cycles_report_uid", "ix_cycles_view_id"} <= indexes
         finally:
             eng.dispose()
         migrate.upgrade(url)

@@ -51,6 +51,16 @@ def _report(k: int, *, alarm: bool, cycle_id: int | None = None) -> CycleReport:
         registration_residual_px=0.1,
         stage_timings_s={"capture": 0.1},
         detections=1 if alarm else 0,
+        preprocess={
+            side: {
+                "frames": 3,
+                "used": [0, 2],
+                "refused": [{"index": 1, "reason": "low correlation"}],
+                "moved": [],
+                "note": None,
+            }
+            for side in ("left", "right")
+        },
     )
     base = CycleReport(VIEW, at, "schedule", None, cycle_id, record, at, clear_evaluated=True)
     if not alarm:
@@ -129,6 +139,10 @@ def test_report_round_trips_through_json() -> None:
     text = json.dumps(report_to_dict(report))
     back = report_from_dict(json.loads(text))
     assert back == report
+    # A report queued before the preprocess field existed still reads (as off).
+    older = report_to_dict(report)
+    del older["record"]["preprocess"]
+    assert report_from_dict(older).record.preprocess is None
     assert back.carries_alarms and not _report(1, alarm=False).carries_alarms
     with pytest.raises(ValueError, match="cycle-report"):
         report_from_dict({"format": "other"})
@@ -215,6 +229,9 @@ def test_a_locked_sqlite_file_queues_reports_and_the_drain_writes_them_in_order(
         rows = s.scalars(select(Cycle).order_by(Cycle.id)).all()
         assert [r.started for r in rows] == [T0 + timedelta(minutes=k) for k in range(7)]
         assert {r.state for r in rows} == {"done"}
+        # The queued reports' pre-processing record made it through the spool to the rows.
+        assert all(r.preprocess == reports[0].record.preprocess for r in rows)
+        assert rows[1].preprocess is not None and rows[1].preprocess["left"]["used"] == [0, 2]
         alarm = s.scalars(select(Alarm).where(Alarm.kind == "clearance")).one()
         assert alarm.count == 4  # reports 0, 1, 3 and 5 saw it: one alarm, deduplicated
         assert alarm.active  # one clear report at a time never reaches N = 3

@@ -85,7 +85,7 @@ def test_migrations_empty_to_head_and_back(backend: str, tmp_path: Path) -> None
 
 def test_alembic_dir_is_found_from_the_package() -> None:
     assert (migrate.alembic_dir() / "versions").is_dir()
-    assert migrate.head_revision() == "0003"
+    assert migrate.head_revision() == "0004"
 
 
 # -- engine -------------------------------------------------------------------------------

@@ -52,6 +52,9 @@ class CycleRecord:
     stage_timings_s: dict[str, float] = field(default_factory=dict)
     snapshot_path: str | None = None  # relative to the tower's data_dir
     detections: int = 0
+    # Burst pre-processing per side: {frames, used, refused: [{index, reason}], moved, note};
+    # None when the view's pre-processing is off (or never ran).
+    preprocess: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,8 @@ def _check_record(record: CycleRecord) -> dict[str, Any]:
             check_aware(stamp, name)
     if record.ptz_poses is not None:
         check_json(record.ptz_poses, "ptz_poses")
+    if record.preprocess is not None:
+        check_json(record.preprocess, "preprocess")
     timings = {
         str(stage): _finite(seconds, f"stage_timings_s[{stage!r}]")
         for stage, seconds in record.stage_timings_s.items()
@@ -157,6 +162,7 @@ def _check_record(record: CycleRecord) -> dict[str, Any]:
         "stage_timings_s": timings,
         "snapshot_path": None if snapshot is None else relative_data_path(snapshot, "snapshot"),
         "detections": int(record.detections),
+        "preprocess": record.preprocess,
     }
 
 

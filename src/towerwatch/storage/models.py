@@ -157,6 +157,9 @@ class Cycle(Base):
     detections: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # The store-and-forward report this row was written from (storage.forward); unique.
     report_uid: Mapped[str | None] = mapped_column(String(36))
+    # Burst pre-processing per side ({frames, used, refused: [{index, reason}], moved, note});
+    # null when the view's [views.preprocess] is off (monitoring.cycle.Preprocessed).
+    preprocess: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
 
     measurements: Mapped[list[Measurement]] = relationship(
         back_populates="cycle", cascade="all, delete-orphan", passive_deletes=True
