@@ -10,6 +10,7 @@ the frames of a burst as a swaying tower does.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 from typing import Any
@@ -28,6 +29,7 @@ from towerwatch.monitoring.cycle import (
     ActiveCalibration,
     CycleOutcome,
     CycleParams,
+    Preprocessed,
     Preprocessing,
     ViewContext,
     load_active_calibration,
@@ -168,6 +170,29 @@ def _open_alarms(rig: Rig, kind: str) -> list[Alarm]:
         return list(s.scalars(stmt))
 
 
+def _stored_preprocess(rig: Rig, cycle_id: int | None) -> dict[str, Any] | None:
+    """The cycle row's `preprocess` record, as the database hands it back."""
+    assert cycle_id is not None
+    with rig.session_factory() as s:
+        row = s.get(Cycle, cycle_id)
+        assert row is not None
+        return row.preprocess
+
+
+def _as_stored(preprocessed: dict[str, Preprocessed]) -> dict[str, Any]:
+    """What the row must hold for the cycle's `preprocessed` (spelled out, not to_record)."""
+    return {
+        side: {
+            "frames": done.frames,
+            "used": list(done.used),
+            "refused": [{"index": i, "reason": r} for i, r in done.refused],
+            "moved": list(done.moved),
+            "note": done.note,
+        }
+        for side, done in preprocessed.items()
+    }
+
+
 def _clear_all(rig: Rig, active: ActiveCalibration) -> None:
     """One single-grab clear cycle resolving whatever the test left open."""
     out = run_cycle(rig.context(params=replace(FAST, resolve_after_n=1)), active)
@@ -298,6 +323,12 @@ def test_a_burst_of_four_pairs_is_grabbed_in_a_row_and_averages_the_noise_down(
         assert row.capture_left_at == first.left.t_utc and row.skew_s == first.skew_s
         assert "preprocess" in (row.stage_timings_s or {})
     assert "preprocess" in out.stage_timings_s
+    # The row keeps which frames were averaged: all four of each camera, none refused.
+    stored = _stored_preprocess(rig, out.cycle_id)
+    assert stored == _as_stored(out.preprocessed) and set(stored) == set(SIDES)
+    for side in SIDES:
+        assert stored[side]["used"] == list(range(BURST)) and stored[side]["refused"] == []
+        assert stored[side]["frames"] == BURST and stored[side]["note"] is None
     for side in SIDES:
         done = out.preprocessed[side]
         assert done.frames == BURST and done.used == tuple(range(BURST)) and done.refused == ()
@@ -371,6 +402,12 @@ def test_a_burst_whose_frames_move_beyond_sway_is_camera_moved(
     assert out.preprocessed["right"].moved == tuple(range(1, BURST))
     assert out.preprocessed["left"].used == tuple(range(BURST))
     assert seen.pair is None and "registration" not in out.stage_timings_s
+    # The faulted cycle's row still tells which frames were refused, and why.
+    stored = _stored_preprocess(rig, out.cycle_id)
+    assert stored == _as_stored(out.preprocessed)
+    assert stored["right"]["used"] == [0] and stored["right"]["moved"] == list(range(1, BURST))
+    assert [r["index"] for r in stored["right"]["refused"]] == list(range(1, BURST))
+    assert all(r["reason"] for r in stored["right"]["refused"])
     assert {a.message and "burst" in a.message for a in _open_alarms(rig, "device")} == {True}
     _clear_all(rig, active)
 
@@ -385,6 +422,11 @@ def test_one_frame_jumping_is_left_out_and_the_rest_averaged(
     left = out.preprocessed["left"]
     assert left.used == (0, 1, 3) and [i for i, _ in left.refused] == [2] and left.moved == (2,)
     assert seen.pair is not None
+    stored = _stored_preprocess(rig, out.cycle_id)
+    assert stored == _as_stored(out.preprocessed)
+    assert stored["left"]["used"] == [0, 1, 3] and stored["left"]["moved"] == [2]
+    assert stored["left"]["refused"] == [{"index": 2, "reason": left.refused[0][1]}]
+    assert stored["right"]["used"] == list(range(BURST)) and stored["right"]["refused"] == []
     shift = register_frame(grabber.pairs[0].left.image, seen.pair.left.image)
     assert shift.ok and math.hypot(*shift.shift_px) < 0.1
 
@@ -409,6 +451,43 @@ def test_a_stream_dropping_mid_burst_is_camera_offline_as_for_a_single_grab(
     assert 3 <= grabber.calls < BURST + 1 and len(grabber.pairs) == grabber.calls - 1
     assert "preprocess" not in out.stage_timings_s and seen.pair is None
     assert out.preprocessed == {}
+    assert _stored_preprocess(rig, out.cycle_id) is None  # no record: the burst never ended
     assert {a.message is not None for a in _open_alarms(rig, "device")} == {True}
     rig.wait_streaming()
     _clear_all(rig, active)
+
+
+def test_a_cycle_without_preprocessing_stores_no_record(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    grabber, seen = _Burst(rig.grabber), _Seen()
+    out = run_cycle(_context(rig, grabber, FAST, seen), active)
+    assert out.outcome == "clear", out.fault
+    assert grabber.calls == 1 and out.preprocessed == {}
+    assert _stored_preprocess(rig, out.cycle_id) is None
+
+
+class _StopAfterDetection(_Seen):
+    """Sets the shutdown event while detecting: the cycle stops before measuring."""
+
+    def __init__(self, shutdown: threading.Event) -> None:
+        super().__init__()
+        self.shutdown = shutdown
+
+    def detect(self, inp: DetectionInput) -> list[Candidate]:
+        self.shutdown.set()
+        return super().detect(inp)
+
+
+def test_a_cycle_interrupted_after_its_burst_keeps_the_record(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    jump = ((0.0, 0.0), (0.0, 0.0), (0.0, 60.0), (0.0, 0.0))
+    shutdown = threading.Event()
+    grabber, seen = _Burst(rig.grabber, sway={"left": jump}), _StopAfterDetection(shutdown)
+    out = run_cycle(_context(rig, grabber, _params(frames=BURST), seen), active, shutdown=shutdown)
+    assert out.outcome == "interrupted" and seen.pair is not None
+    assert [i for i, _ in out.preprocessed["left"].refused] == [2]
+    stored = _stored_preprocess(rig, out.cycle_id)
+    assert stored == _as_stored(out.preprocessed)
+    assert stored["left"]["used"] == [0, 1, 3]

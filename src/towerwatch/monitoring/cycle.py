@@ -165,6 +165,16 @@ class Preprocessed:
     moved: tuple[int, ...] = ()  # refused indices whose shift exceeded max_shift_px
     note: str | None = None  # why the first frame went out unprocessed, when it did
 
+    def to_record(self) -> dict[str, Any]:
+        """The side's entry of the cycle row's `preprocess` column (plain JSON)."""
+        return {
+            "frames": int(self.frames),
+            "used": [int(i) for i in self.used],
+            "refused": [{"index": int(i), "reason": str(r)} for i, r in self.refused],
+            "moved": [int(i) for i in self.moved],
+            "note": self.note,
+        }
+
 
 @dataclass(frozen=True)
 class CycleParams:
@@ -834,6 +844,9 @@ class _Run:
             stage_timings_s=dict(self.timings),
             snapshot_path=self.snapshot_path,
             detections=len(self.candidates),
+            # Whatever sides were pre-processed, also when the cycle faulted after (or during)
+            # the burst; None when pre-processing is off or did not get to run.
+            preprocess={side: done.to_record() for side, done in self.preprocessed.items()} or None,
         )
 
     def to_outcome(
