@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from datetime import timedelta
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from api_fakes import (
     FakeMonitor,
     add_cycle,
     auth,
+    cycle_record,
 )
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
@@ -20,7 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from towerwatch.api import create_app
 from towerwatch.monitoring.detector import Candidate
 from towerwatch.storage.calibrations import activate_calibration, add_calibration
-from towerwatch.storage.cycles import start_cycle
+from towerwatch.storage.cycles import finish_cycle, start_cycle
 
 STATUS = "/api/v1/status"
 CYCLES = "/api/v1/cycles"
@@ -217,6 +219,38 @@ def test_cycle_detail_has_its_measurements(
     assert m["sigma_gcs_m"] == [0.1, 0.3, 0.1]
     assert (m["source"], m["object_class"], m["conductor"]) == ("baseline", "crane", "A")
     assert (fault["outcome"], fault["fault"]) == ("device_fault", "left camera offline")
+
+
+PREPROCESS = {
+    "left": {
+        "frames": 4,
+        "used": [0, 1, 3],
+        "refused": [{"index": 2, "reason": "shift 60.0 px beyond 8.0 px"}],
+        "moved": [2],
+        "note": None,
+    },
+    "right": {"frames": 4, "used": [0, 1, 2, 3], "refused": [], "moved": [], "note": None},
+}
+
+
+def test_cycles_show_the_burst_preprocessing(
+    factory: sessionmaker[Session], tokens: dict[str, str]
+) -> None:
+    plain = add_cycle(factory, "span12", T0)
+    with factory.begin() as s:
+        row = start_cycle(s, "span12", None, T0 + timedelta(minutes=5))
+        record = cycle_record(T0 + timedelta(minutes=5, seconds=3), "clear")
+        finish_cycle(s, row.id, replace(record, preprocess=PREPROCESS))
+        burst = row.id
+    with _client(factory) as c:
+        items = {i["id"]: i for i in _get(c, tokens, CYCLES, view="span12").json()["items"]}
+        detail = _get(c, tokens, f"{CYCLES}/{burst}").json()
+        status = _get(c, tokens, STATUS).json()
+    assert items[burst]["preprocess"] == PREPROCESS
+    assert items[plain]["preprocess"] is None  # pre-processing off
+    assert detail["preprocess"] == PREPROCESS
+    (span12,) = [v for v in status["views"] if v["name"] == "span12"]
+    assert span12["last_cycle"]["preprocess"] == PREPROCESS
 
 
 @pytest.mark.parametrize(

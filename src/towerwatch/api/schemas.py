@@ -189,6 +189,23 @@ AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
 # -- cycles -------------------------------------------------------------------------------
 
 
+class PreprocessRefusal(_Out):
+    """A frame of a burst that anti-shake left out, and why."""
+
+    index: int = Field(description="burst index (0: the first pair's frame)")
+    reason: str
+
+
+class PreprocessSide(_Out):
+    """What pre-processing made of one camera's burst."""
+
+    frames: int = Field(description="frames grabbed")
+    used: list[int] = Field(description="burst indices averaged into the image")
+    refused: list[PreprocessRefusal] = Field(description="frames left out by anti-shake")
+    moved: list[int] = Field(description="refused indices that shifted beyond the sway limit")
+    note: str | None = Field(description="why the first frame went out as grabbed, when it did")
+
+
 class Cycle(_Out):
     """One surveillance cycle of a view: capture, registration, timings, outcome."""
 
@@ -211,6 +228,10 @@ class Cycle(_Out):
     stage_timings_s: dict[str, float] | None
     detections: int = Field(description="candidate points the detectors reported")
     has_snapshot: bool
+    preprocess: dict[str, PreprocessSide] | None = Field(
+        default=None,
+        description="per side (left, right), the burst pre-processing; null when it is off",
+    )
 
     @classmethod
     def fields_from_row(cls, row: models.Cycle) -> dict[str, object]:
@@ -233,6 +254,7 @@ class Cycle(_Out):
             "stage_timings_s": row.stage_timings_s,
             "detections": row.detections,
             "has_snapshot": row.snapshot_path is not None,
+            "preprocess": row.preprocess,
         }
 
     @classmethod
