@@ -54,8 +54,6 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.special import ndtr
 
 sys.path.insert(0, str(Path(__file__).parent))
 from machine import machine  # noqa: E402
@@ -71,9 +69,10 @@ from towerwatch.reproduce import paper  # noqa: E402
 from towerwatch.sim.observe import pole_markers, true_cameras  # noqa: E402
 from towerwatch.sim.render import Renderer  # noqa: E402
 from towerwatch.sim.scene import Obstacle, Scene, load_scene  # noqa: E402
-from towerwatch.vision.change import ChangedRegion, changed_regions  # noqa: E402
+from towerwatch.vision.change import changed_regions  # noqa: E402
 from towerwatch.vision.epipolar import match_along_epipolar  # noqa: E402
 from towerwatch.vision.markers import ProposedSurvey, propose_survey  # noqa: E402
+from towerwatch.vision.silhouette import SilhouetteTop, silhouette_top  # noqa: E402
 
 Array = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -81,7 +80,6 @@ Image = NDArray[np.uint8]
 TRUE_HEIGHT_M = paper.OBSTACLE_HEIGHT_M
 HEAD_HALF_M = 0.1  # the person's head is 0.2 m square (sim.render_objects), truth side only
 POINT_SIGMA_PX = 0.1  # pixel sigma given to triangulation (it only weights the covariance)
-_SQRT_2PI = math.sqrt(2.0 * math.pi)
 # random streams of one seed
 _NOMINAL, _CAL_NOISE, _REF_NOISE, _OBS_NOISE = range(4)
 
@@ -197,212 +195,8 @@ def calibrate_from_frames(
 
 
 # ---------------------------------------------------------------------------------------------
-# Step 2: the top of the object's silhouette, sub-pixel
-
-
-def _integrated_step(x: Array, sigma: float) -> Array:
-    z = x / sigma
-    out: Array = sigma * (z * ndtr(z) + np.exp(-0.5 * z * z) / _SQRT_2PI)
-    return out
-
-
-def coverage(x: Array, sigma: float) -> Array:
-    """Share of a pixel covered by a Gaussian-blurred step, object at x > 0 (x: centre - edge).
-
-    >>> [round(float(c), 3) for c in coverage(np.array([-3.0, 0.0, 3.0]), 0.6)]
-    [0.0, 0.5, 1.0]
-    """
-    return _integrated_step(x + 0.5, sigma) - _integrated_step(x - 0.5, sigma)
-
-
-@dataclass(frozen=True)
-class Boundary:
-    """A straight boundary fitted over several lines of pixels (coordinates along the lines)."""
-
-    offset_px: float  # the boundary on a line is offset_px + that line's shift
-    band_px: float  # width of the narrow band next to it (a side face seen obliquely)
-    blur_px: float
-    rms: float  # residual, grey levels per channel
-
-
-def _pixel_coverage(x: Array) -> Array:
-    """Share of a pixel covered by a sharp step, object at x > 0 (x: centre - edge)."""
-    out: Array = np.clip(x + 0.5, 0.0, 1.0)
-    return out
-
-
-def _blur_kernel(sigma: float, radius: int = 3) -> Array:
-    k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
-    out: Array = k / k.sum()
-    return out
-
-
-def _blur_lines(a: Array, kernel: Array) -> Array:
-    """Convolve each line (axis 1) with the kernel, keeping only fully covered pixels."""
-    r = len(kernel) // 2
-    n = a.shape[1] - 2 * r
-    out: Array = sum(kernel[i] * a[:, i : i + n] for i in range(len(kernel)))
-    return out
-
-
-def fit_boundary(
-    cur: Array,
-    ref: Array,
-    shifts: Array,
-    side: int,
-    first_inside: Sequence[int],
-    blur_px: float | None = None,
-    n_out: int = 3,
-    n_in: int = 3,
-) -> Boundary:
-    """Fit one straight boundary across lines of pixels (cur, ref: (lines, length, 3) floats).
-
-    The object lies towards increasing index when side = +1, decreasing when -1; pixel k of
-    line j sees the boundary at offset + shifts[j]. Model, as a lens forms it: each pixel of
-    the sharp image is composited from the background (taken from the reference frame), a
-    band of width w and one colour for all lines (a side face seen obliquely) and the object's
-    colour of that line, by the share of the pixel each covers; the composite is then blurred
-    across the boundary by a Gaussian. Blurring the composite, not the coverage alone, keeps a
-    textured background's own edges from pulling the boundary. `first_inside` is a rough
-    first object pixel per line. The colours enter linearly and are solved for inside each
-    evaluation (variable projection): the search runs over the offset, the band width and,
-    unless `blur_px` is given, the blur.
-    """
-    n = len(first_inside)
-    radius = 3
-    steps = np.arange(-n_out - radius, n_in + radius + 1)
-    idx = np.asarray(first_inside, dtype=np.intp)[:, None] + side * steps[None, :]
-    rows = np.arange(n)[:, None]
-    bg, obs = ref[rows, idx], cur[rows, idx][:, radius:-radius]  # (lines, pixels, 3)
-    m = obs.shape[1]
-    line_of = np.repeat(np.arange(n), m)
-    obs_flat = obs.reshape(-1, 3)
-
-    def solve(p: Array) -> tuple[Array, Array]:
-        e, w = float(p[0]), float(p[1])
-        kernel = _blur_kernel(float(p[2]) if blur_px is None else blur_px, radius)
-        x = side * (idx - (e + shifts[:, None]))
-        outer, inner = _pixel_coverage(x), _pixel_coverage(x - w)
-        a_band = _blur_lines(outer - inner, kernel).ravel()
-        a_obj = _blur_lines(inner, kernel).ravel()
-        rest = np.stack([_blur_lines((1.0 - outer) * bg[..., c], kernel) for c in range(3)], -1)
-        # obs = blur(band share) c_band + blur(object share) c_obj[line] + blur(rest of bg)
-        A = np.zeros((n * m, n + 1))
-        A[:, 0] = a_band
-        A[np.arange(n * m), 1 + line_of] = a_obj
-        Y = obs_flat - rest.reshape(-1, 3)
-        coef = np.linalg.lstsq(A, Y, rcond=None)[0]
-        r: Array = (A @ coef - Y).ravel()
-        return r, coef
-
-    e0 = float(np.median(np.asarray(first_inside) - shifts)) - 0.5 * side
-    lo = np.array([e0 - 3.0, 0.0, 0.3])
-    hi = np.array([e0 + 3.0, 4.0, 1.5])
-    k = 3 if blur_px is None else 2
-    # the cost has kinks where the boundary crosses pixel edges: start from a coarse grid
-    grid = [
-        np.array([e, w, 0.6])[:k]
-        for e in np.arange(e0 - 2.0, e0 + 2.01, 0.25)
-        for w in (0.0, 0.75, 1.5, 2.5)
-    ]
-    p0 = min(grid, key=lambda p: float(np.sum(solve(p)[0] ** 2)))
-    res = least_squares(lambda p: solve(p)[0], p0, bounds=(lo[:k], hi[:k]), diff_step=1e-3)
-    blur = float(res.x[2]) if blur_px is None else blur_px
-    return Boundary(float(res.x[0]), float(res.x[1]), blur, float(np.sqrt(np.mean(res.fun**2))))
-
-
-@dataclass(frozen=True)
-class SilhouetteTop:
-    """The top of an object's silhouette: the top row and the left and right boundaries there."""
-
-    v_top_px: float
-    u_left_px: float  # left boundary where it meets the top row
-    u_right_px: float
-    rows: int  # lines the side boundaries were fitted on
-    blur_px: tuple[float, float, float]  # (top, left, right) fits
-    rms: float  # worst fit residual, grey levels
-
-    def corner(self, which: str) -> tuple[float, float]:
-        """The top-left or top-right corner (pixels)."""
-        return (self.u_left_px if which == "left" else self.u_right_px), self.v_top_px
-
-
-def silhouette_top(
-    reference: Image,
-    current: Image,
-    region: ChangedRegion,
-    du_dv: float,
-    blur_px: float | None = None,
-    threshold: float = 15.0,
-    min_rows: int = 4,
-) -> SilhouetteTop:
-    """Sub-pixel top of one changed region (pixels of `current`); ValueError if not measurable.
-
-    The side boundaries are fitted on the rows below the top band down to where the object
-    widens (a head on shoulders) and run along `du_dv`, the image slope of the GCS vertical
-    there. `threshold` (grey levels, largest channel) marks the rough object pixels.
-    """
-    H, W = current.shape[:2]
-    reach = 25  # the object's top may be this wide either side of the region's top point
-    u_c, v_c = round(region.top_uv[0]), int(region.top_uv[1])
-    if not (reach + 12 <= u_c < W - reach - 12 and 16 <= v_c < H - 56):
-        raise ValueError(f"region top ({u_c}, {v_c}) is too near the image edge")
-    # work in a window around the top; (u0, v0) is its corner in the image
-    u0, v0 = u_c - reach - 10, v_c - 14
-    win = (slice(v0, v_c + 56), slice(u0, u_c + reach + 11))
-    C = current[win].astype(np.float64)
-    B = reference[win].astype(np.float64)
-    D = np.abs(C - B).max(axis=2)
-    h, w = D.shape
-    iu, iv = u_c - u0, v_c - v0
-    # rough top row: first row of the column band around the top point that differs; the
-    # search starts 6 rows above it so the fits' reach above r0 stays inside the window
-    column = D[iv - 6 : iv + 10, iu - 2 : iu + 3].mean(axis=1)
-    above = np.flatnonzero(column > threshold)
-    if above.size == 0:
-        raise ValueError("no contrast at the region's top")
-    r0 = iv - 6 + int(above[0])
-
-    def extent(v: int) -> tuple[int, int] | None:
-        on = np.flatnonzero(D[v, iu - reach : iu + reach + 1] > threshold)
-        if on.size == 0 or on[0] == 0 or on[-1] == 2 * reach:
-            return None
-        return iu - reach + int(on[0]), iu - reach + int(on[-1])
-
-    first = extent(r0 + 4)
-    if first is None:
-        raise ValueError("no object row below the top")
-    width0 = first[1] - first[0]
-    rows, lefts, rights = [], [], []
-    for v in range(r0 + 4, h - 4):
-        ext = extent(v)
-        if ext is None or ext[1] - ext[0] > width0 + 3 or ext[1] - ext[0] < width0 - 3:
-            break
-        rows.append(v)
-        lefts.append(ext[0])
-        rights.append(ext[1])
-    rows, lefts, rights = rows[:-1], lefts[:-1], rights[:-1]  # the last one may be blurred
-    if len(rows) < min_rows:
-        raise ValueError(f"only {len(rows)} rows below the top to fit its sides on")
-    if width0 < 6:
-        raise ValueError(f"the top is {width0} px wide: too narrow to fit its top row")
-    r = np.array(rows)
-    shifts = du_dv * (r - r0)
-    left = fit_boundary(C[r], B[r], shifts, +1, lefts, blur_px)
-    right = fit_boundary(C[r], B[r], shifts, -1, rights, blur_px)
-    cols = np.arange(first[0] + 2, first[1] - 1)
-    Ct = np.transpose(C[:, cols], (1, 0, 2))
-    Bt = np.transpose(B[:, cols], (1, 0, 2))
-    top = fit_boundary(Ct, Bt, np.zeros(len(cols)), +1, [r0] * len(cols), blur_px, 4, 4)
-    v_top = top.offset_px
-    return SilhouetteTop(
-        v_top + v0,
-        left.offset_px + du_dv * (v_top - r0) + u0,
-        right.offset_px + du_dv * (v_top - r0) + u0,
-        len(rows),
-        (top.blur_px, left.blur_px, right.blur_px),
-        max(top.rms, left.rms, right.rms),
-    )
+# Step 2: the top of the object's silhouette, sub-pixel (`towerwatch.vision.silhouette`) along
+# the image slope of the GCS vertical there
 
 
 def vertical_slope(cam: Camera, X_gcs: Array) -> float:
