@@ -1,6 +1,7 @@
 """StereoDetector on rendered demo frames: speed, recall, false alarms, top-point error.
 
-    .venv/bin/python benchmarks/run_detector.py [--fa-seconds 180] [--out FILE]
+    .venv/bin/python benchmarks/run_detector.py [--parts abcdr] [--fa-seconds 180]
+        [--fa-real-cycles 300] [--fa-real-seconds S] [--fa-real-seed 7] [--out FILE]
 
 (a) Speed: `StereoDetector.detect` per 1920x1080 pair (the learned ground cached, as in
     the daemon) on the busiest demo frame (trees, poles, the crane driven in) and on a clear
@@ -14,6 +15,13 @@
 (c) False alarms: clear-corridor frames (no obstacles) with fresh sensor noise at four
     poses (home and three drifts of a few hundredths of a degree), as many cycles as
     --fa-seconds allow; a false alarm = a cycle with any measured candidate.
+(r) False alarms on a realistic clear corridor (the issue's target): edge trees beyond the
+    reporting distance and shrubs, all swaying per cycle; each dome lands off its preset as
+    the simulated PTZ does and is re-registered against its reference as in the daemon;
+    frames and references through JPEG; sensor noise. A false alarm = a cycle in which a
+    measured point gets a severity from the rules; phantoms (measured points whose sight
+    misses every plant) and cycles with any measured point are counted too. Stops after
+    --fa-real-cycles or --fa-real-seconds, whichever comes first. See `report_real`.
 (d) Top point of a 20 m crane 40-120 m away after triangulation: the demo view at zoom 3
     cannot see a 20 m top nearer than ~170 m (its view ends 2.4 deg above the horizon), so a
     wider variant of the demo view is used (zoom 1.5, tilt 0.5 deg down, corridor 30-200 m);
@@ -31,6 +39,7 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -42,18 +51,23 @@ sys.path.insert(0, str(Path(__file__).parent))
 from machine import machine  # noqa: E402
 
 from towerwatch.capture.pair import FramePair  # noqa: E402
-from towerwatch.capture.registration import ReferenceFrame  # noqa: E402
+from towerwatch.capture.registration import CameraMoved, ReferenceFrame, reregister  # noqa: E402
 from towerwatch.capture.rtsp_reader import Frame  # noqa: E402
-from towerwatch.config.models import default_threshold_tree  # noqa: E402
+from towerwatch.config.models import ThresholdsConfig, default_threshold_tree  # noqa: E402
 from towerwatch.devices.base import PTZPosition  # noqa: E402
 from towerwatch.geometry.calibration import StereoCalibration  # noqa: E402
-from towerwatch.geometry.camera import Camera, rays_gcs  # noqa: E402
+from towerwatch.geometry.camera import Camera, project, rays_gcs  # noqa: E402
 from towerwatch.geometry.conductor import Catenary, nearest_clearance  # noqa: E402
 from towerwatch.monitoring.detector import Candidate, DetectionInput  # noqa: E402
 from towerwatch.monitoring.measure import Measured, depth_range_m, measure_candidates  # noqa: E402
-from towerwatch.monitoring.stereo_detector import StereoDetector  # noqa: E402
+from towerwatch.monitoring.rules import decide_object  # noqa: E402
+from towerwatch.monitoring.stereo_detector import (  # noqa: E402
+    FrameRefused,
+    StereoDetector,
+    StereoParams,
+)
 from towerwatch.sim.optics import camera_at, preset_position  # noqa: E402
-from towerwatch.sim.render import Renderer  # noqa: E402
+from towerwatch.sim.render import Renderer, _Lru  # noqa: E402
 from towerwatch.sim.scene import Obstacle, PoleGrid, Scene, load_scene  # noqa: E402
 from towerwatch.vision.dense import (  # noqa: E402
     DenseParams,
@@ -436,6 +450,281 @@ def bench_false_alarms(demo: Scene, seconds: float) -> dict[str, object]:
             "refused": refused}  # fmt: skip
 
 
+# --- (r) false alarms, realistic: codec, pointing error, swaying vegetation -----------------
+
+LANDING_SIGMA_DEG = 0.03  # sim.ptz_model.SimulatedPTZ's default spread of a preset landing
+JPEG_QUALITY = 75  # coarser than the simulated RTSP stream's 85 (sim/rtsp_server.py)
+POSE_POOL = 20  # exactly rendered landings per dome (a new pose costs ~1-2.5 s to paint)
+CLEAR_MARGIN_M = 0.5  # edge trees stand this far beyond the detector's reporting distance
+SIGHT_M = 1.0  # a measured point whose line of sight passes this near a plant looks at it
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A tree or shrub of the realistic clear corridor and how far its crown top sways."""
+
+    ob: Obstacle
+    sway_m: float  # amplitude of the crown top's displacement in the strongest gust
+    role: str  # "edge tree" (beside the corridor) or "shrub" (in it, below the 2 m threshold)
+
+
+def vegetation(conductors: list[Catenary], seed: int) -> list[Plant]:
+    """Seeded trees lining the corridor beyond the reporting distance and shrubs in it.
+
+    A tree nearer than `StereoParams.max_clearance_m` (20 m) to a conductor is a real object
+    the detector reports and measures, so the edge trees stand farther than that even at full
+    sway (plus CLEAR_MARGIN_M), and nothing stands within the 15 m protection zone: any alarm
+    is then a false one. The shrubs (0.8-1.5 m) stand in the corridor below the detector's
+    2 m object threshold.
+    """
+    rng = np.random.default_rng([seed, 1])
+    limit = StereoParams().max_clearance_m + CLEAR_MARGIN_M
+    out: list[Plant] = []
+    for k, y in enumerate(np.arange(112.0, 345.0, 18.0)):
+        side = 1.0 if k % 2 == 0 else -1.0
+        h = float(rng.uniform(8.0, 16.0))
+        w = float(rng.uniform(5.0, 8.0))
+        sway = float(rng.uniform(0.15, 0.45))
+        x = side * float(rng.uniform(24.0, 30.0))
+        y_m = float(y + rng.uniform(-5.0, 5.0))
+        ob = Obstacle(f"E{k}", (x, y_m, 0.0), h, kind="tree", width_m=w)
+        while true_clearance(ob, conductors) - sway < limit:  # pushed out until clear
+            ob = dataclasses.replace(ob, foot_gcs=(ob.foot_gcs[0] + side, y_m, 0.0))
+        out.append(Plant(ob, sway, "edge tree"))
+    for k in range(8):
+        h = float(rng.uniform(0.8, 1.5))
+        foot = (float(rng.uniform(-12.0, 12.0)), float(rng.uniform(110.0, 340.0)), 0.0)
+        ob = Obstacle(f"S{k}", foot, h, kind="tree", width_m=float(rng.uniform(0.8, h)))
+        out.append(Plant(ob, float(rng.uniform(0.03, 0.08)), "shrub"))
+    return out
+
+
+def swayed(plants: list[Plant], wind_az_deg: float, rng: np.random.Generator) -> list[Obstacle]:
+    """The plants in this cycle's gust: each shifted along the wind by its own phase.
+
+    The whole plant shifts by the crown top's displacement (Obstacle has no lean), so the
+    trunk's foot moves too: harsher than a real tree, whose foot stays put.
+    """
+    gust = float(rng.uniform(0.3, 1.0))
+    az = math.radians(wind_az_deg + rng.normal(0.0, 20.0))
+    along = np.array([math.sin(az), math.cos(az)])
+    across = np.array([math.cos(az), -math.sin(az)])
+    out = []
+    for p in plants:
+        d = p.sway_m * gust * (rng.uniform(-1.0, 1.0) * along + 0.3 * rng.normal() * across)
+        x, y, z = p.ob.foot_gcs
+        out.append(dataclasses.replace(p.ob, foot_gcs=(x + float(d[0]), y + float(d[1]), z)))
+    return out
+
+
+def codec(image: Image, quality: int = JPEG_QUALITY) -> Image:
+    """A JPEG round trip: 8x8 DCT blocking and ringing, as a stream adds; 0: none."""
+    if quality <= 0:
+        return image
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return np.asarray(cv2.imdecode(buf, cv2.IMREAD_COLOR), dtype=np.uint8)
+
+
+def landings(scene: Scene, rng: np.random.Generator) -> dict[str, list[Camera]]:
+    """POSE_POOL true cameras per dome, each landing off its preset by N(0, sigma) per axis."""
+    out: dict[str, list[Camera]] = {}
+    for s in SIDES:
+        spec = getattr(scene, s)
+        home = preset_position(spec)
+        e = rng.normal(0.0, LANDING_SIGMA_DEG, (POSE_POOL, 2))
+        out[s] = [
+            camera_at(spec, PTZPosition(home.pan_deg + a, home.tilt_deg + b, home.zoom))
+            for a, b in e
+        ]
+    return out
+
+
+def angle_deg(R_a: Array, R_b: Array) -> float:
+    """Angle of the rotation between two camera rotations, degrees."""
+    c = (np.trace(R_a @ R_b.T) - 1.0) / 2.0
+    return math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
+
+
+def sight_of(C_gcs: Array, X_gcs: Array, plants: list[Obstacle]) -> tuple[str, float]:
+    """The plant nearest the line of sight C -> X and by how much that sight misses it (m).
+
+    A point measured on a plant at a wrong range (a far crown's depth scatters by metres)
+    still looks at it; a point whose sight misses every plant shows nothing that is there.
+    """
+    d = (X_gcs - C_gcs) / np.linalg.norm(X_gcs - C_gcs)
+    best = ("", math.inf)
+    for ob in plants:
+        r = ob.width_m / 2
+        foot = np.asarray(ob.foot_gcs, dtype=np.float64)
+        centre = foot + [0.0, 0.0, max(ob.height_m - r, r)]
+        trunk = foot + np.linspace(0.0, 1.0, 20)[:, None] * (centre - foot)
+        P = np.vstack([centre, trunk]) - C_gcs
+        off = np.linalg.norm(P - (P @ d)[:, None] * d, axis=1)
+        miss = float(
+            max(min(off[0] - r, float(np.min(off[1:])) - max(0.06 * ob.width_m, 0.08)), 0.0)
+        )
+        if miss < best[1]:
+            best = (ob.name, miss)
+    return best
+
+
+def bench_false_alarms_real(
+    demo: Scene,
+    max_cycles: int,
+    seconds: float,
+    seed: int,
+    jpeg: int = JPEG_QUALITY,
+    true_pose: bool = False,
+    still: bool = False,
+) -> dict[str, object]:
+    """Clear-corridor cycles as the daemon sees them: see `report_real`.
+
+    For finding causes: `jpeg` 0 skips the codec, `true_pose` gives the detector the true
+    cameras instead of the registered ones, `still` keeps the plants at rest.
+    """
+    scene = clear(demo)
+    cond = conductors_of(demo)
+    plants = vegetation(cond, seed)
+    rest = dataclasses.replace(scene, obstacles=tuple(p.ob for p in plants))
+    base = Renderer(rest)
+    # every pooled landing's background stays cached (the renderer keeps 4; each is 25 MB)
+    base._shared.backgrounds = _Lru(2 * POSE_POOL + 2)
+    home = cams_of(rest)
+    refs = {
+        s: ReferenceFrame(
+            s, home[s], codec(base.render(home[s], np.random.default_rng([seed, 0, k])), jpeg)
+        )
+        for k, s in enumerate(SIDES)
+    }
+    pool = landings(rest, np.random.default_rng([seed, 2]))
+    t = time.perf_counter()
+    for s in SIDES:
+        for cam in pool[s]:
+            base.static_frame(cam)
+    log(f"fa-real: {len(plants)} plants, {2 * POSE_POOL} landings painted in "
+        f"{time.perf_counter() - t:.0f} s")  # fmt: skip
+    in_view = sum(
+        bool(0 <= uv[0] < 1920 and 0 <= uv[1] < 1080)
+        for p in plants
+        for uv in project(home["left"], [[*p.ob.foot_gcs[:2], p.ob.height_m - p.ob.width_m / 2]])
+    )
+    thresholds = ThresholdsConfig(**default_threshold_tree(220))
+    det = StereoDetector(cond)
+    wind_az = float(np.random.default_rng([seed, 3]).uniform(0.0, 360.0))
+    counts = dict.fromkeys(
+        ("cycles", "alarms", "phantoms", "measured", "with_candidates", "camera_moved"), 0
+    )
+    per_plant: dict[str, list[tuple[int, float, float]]] = {}
+    refused: dict[str, int] = {}
+    events: list[dict[str, object]] = []
+    stage_s: dict[str, list[float]] = {
+        k: [] for k in ("cycle", "render", "codec", "registration", "detect", "measure")
+    }
+    reg_err_px: list[float] = []
+    landing_deg: list[float] = []
+    t_start = time.perf_counter()
+    while counts["cycles"] < max_cycles and time.perf_counter() - t_start < seconds:
+        c = counts["cycles"]
+        counts["cycles"] += 1
+        rng = np.random.default_rng([seed, 4, c])
+        t0 = time.perf_counter()
+        k_pose = {s: int(i) for s, i in zip(SIDES, rng.integers(POSE_POOL, size=2), strict=True)}
+        cams = {s: pool[s][k_pose[s]] for s in SIDES}
+        now_plants = swayed(plants, wind_az, rng)
+        if still:
+            now_plants = [p.ob for p in plants]
+        r = base.with_scene(dataclasses.replace(rest, obstacles=tuple(now_plants)))
+        raw = {s: r.render(cams[s], rng) for s in SIDES}
+        t1 = time.perf_counter()
+        imgs = {s: codec(raw[s], jpeg) for s in SIDES}
+        t2 = time.perf_counter()
+        try:  # as the daemon's cycle: each camera re-registered against its reference
+            regs = {s: reregister(refs[s], imgs[s]) for s in SIDES}
+        except CameraMoved:
+            counts["camera_moved"] += 1
+            continue
+        t3 = time.perf_counter()
+        for s in SIDES:
+            landing_deg.append(angle_deg(cams[s].R, home[s].R))
+            f = float(cams[s].K[0, 0])
+            reg_err_px.append(math.radians(angle_deg(regs[s].camera.R, cams[s].R)) * f)
+        now = datetime.now(UTC)
+        frames = {s: Frame(imgs[s], 1.0, now, 1, s) for s in SIDES}
+        cal = StereoCalibration((1920, 1080), regs["left"].camera, regs["right"].camera)
+        R_delta = {s: regs[s].registration.R_delta for s in SIDES}
+        if true_pose:
+            cal = StereoCalibration((1920, 1080), cams["left"], cams["right"])
+            R_delta = {s: cams[s].R @ home[s].R.T for s in SIDES}
+        inp = DetectionInput(
+            "bench", FramePair(frames["left"], frames["right"], 0.0), cal, refs, R_delta,
+            60.0, 400.0,
+        )  # fmt: skip
+        try:
+            cands = det.detect(inp)
+        except FrameRefused as exc:
+            refused[exc.reason] = refused.get(exc.reason, 0) + 1
+            continue
+        t4 = time.perf_counter()
+        meas = measure(inp, cands, cond) if cands else []
+        t5 = time.perf_counter()
+        for k, v in zip(
+            stage_s, (t5 - t0, t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True
+        ):
+            stage_s[k].append(v)
+        counts["with_candidates"] += bool(cands)
+        counts["measured"] += bool(meas)
+        alarm = phantom = False
+        C_left = cal.left.center_gcs
+        for m in meas:
+            X = np.asarray(m.obj.X_gcs)
+            name, miss_m = sight_of(C_left, X, now_plants)
+            verdict = decide_object("bench", m.obj, thresholds)
+            severity = getattr(verdict, "severity", "refused")
+            ev = {
+                "cycle": c,
+                "X_gcs": tuple(round(float(v), 2) for v in X),
+                "class": m.obj.object_class,
+                "clearance_m": m.obj.clearance.distance_m,
+                "plant": name,
+                "sight_miss_m": miss_m,
+                "off_m": distance_to_object(X, next(o for o in now_plants if o.name == name)),
+                "severity": severity,
+            }
+            agg = per_plant.setdefault(name if miss_m <= SIGHT_M else "none", [])
+            agg.append((c, ev["clearance_m"], ev["off_m"]))
+            alarm |= severity not in (None, "refused")
+            phantom |= miss_m > SIGHT_M
+            if (severity not in (None, "refused") or miss_m > SIGHT_M) and len(events) < 200:
+                events.append(ev)
+                log(f"fa-real FALSE ALARM or phantom, cycle {c}: {ev}")
+        counts["alarms"] += alarm
+        counts["phantoms"] += phantom
+        if counts["cycles"] % 25 == 0:
+            el = time.perf_counter() - t_start
+            log(f"fa-real {counts['cycles']} cycles in {el:.0f} s "
+                f"({el / counts['cycles']:.2f} s/cycle): {counts['alarms']} false alarms, "
+                f"{counts['phantoms']} with phantoms, {counts['measured']} measured, "
+                f"{counts['with_candidates']} with candidates, {counts['camera_moved']} "
+                f"camera moved, refused {refused}")  # fmt: skip
+    elapsed = time.perf_counter() - t_start
+    log(f"fa-real: {counts} refused {refused} in {elapsed:.0f} s")
+    return {
+        **counts,
+        "refused": refused,
+        "events": events,
+        "per_plant": per_plant,
+        "seconds": elapsed,
+        "seed": seed,
+        "plants": plants,
+        "in_view": in_view,
+        "wind_az_deg": wind_az,
+        "stage_s": {k: statistics.median(v) if v else math.nan for k, v in stage_s.items()},
+        "reg_err_px": reg_err_px,
+        "landing_deg": landing_deg,
+    }
+
+
 # --- (d) near crane tops ----------------------------------------------------------------------
 
 
@@ -615,20 +904,184 @@ def report(speed: dict, recall: dict, fa: dict, near: dict, args: argparse.Names
     return "\n".join(lines) + "\n"
 
 
+def upper_95(n_events: int, n: int) -> float:
+    """One-sided 95 % upper bound of a rate from n_events in n trials (exact binomial)."""
+    if n <= 0:
+        return math.nan
+    if n_events >= n:
+        return 1.0
+    lo, hi = n_events / n, 1.0
+    for _ in range(60):  # bisect P(X <= n_events | p) = 0.05
+        mid = (lo + hi) / 2
+        cdf = sum(math.comb(n, k) * mid**k * (1 - mid) ** (n - k) for k in range(n_events + 1))
+        lo, hi = (mid, hi) if cdf > 0.05 else (lo, mid)
+    return hi
+
+
+def report_real(fa: dict, args: argparse.Namespace) -> str:
+    """The realistic false-alarm section."""
+    n = fa["cycles"]
+    judged = n - fa["camera_moved"] - sum(fa["refused"].values())
+    bound = upper_95(fa["alarms"], judged)
+    bound_ph = upper_95(fa["phantoms"], judged)
+    st = fa["stage_s"]
+    trees = [p for p in fa["plants"] if p.role == "edge tree"]
+    shrubs = [p for p in fa["plants"] if p.role == "shrub"]
+    cond = conductors_of(load_scene("demo"))
+    clear_m = min(true_clearance(p.ob, cond) - p.sway_m for p in trees)
+    reg = fa["reg_err_px"]
+    rate = 1000 * fa["alarms"] / max(judged, 1)
+    met = "yes" if bound <= 0.001 else ("not shown" if rate <= 1.0 else "no")
+    cmd = (
+        "`nice -n 10 .venv/bin/python benchmarks/run_detector.py --parts r "
+        f"--fa-real-cycles {args.fa_real_cycles} --fa-real-seed {fa['seed']}"
+        + (
+            f" --fa-real-seconds {args.fa_real_seconds:.0f}"
+            if math.isfinite(args.fa_real_seconds)
+            else ""
+        )
+        + (f" --fa-real-jpeg {args.fa_real_jpeg}" if args.fa_real_jpeg != JPEG_QUALITY else "")
+        + (" --fa-real-true-pose" if args.fa_real_true_pose else "")
+        + (" --fa-real-still" if args.fa_real_still else "")
+        + "`"
+    )
+    lines = [
+        "## Stereo detector: false alarms on a realistic clear corridor (issue 5)",
+        "",
+        f"Machine: {machine()}; 1-minute load average {args.load[0]:.1f} before the run and "
+        f"{os.getloadavg()[0]:.1f} after (shared machine). {cmd}.",
+        "",
+        "| Target | Measured | Met |",
+        "|---|---|---|",
+        f"| ≤ 1 false alarm per 1000 clear cycles with sensor noise, codec artefacts, PTZ "
+        f"pointing error and moving vegetation | {fa['alarms']} in {judged} judged cycles "
+        f"({rate:.2f} per 1000; one-sided 95 % upper bound {1000 * bound:.2f} per 1000) "
+        f"| {met} |",
+        "",
+        f"**Counts.** Cycles run: {n} in {fa['seconds']:.0f} s (median {st['cycle']:.2f} s "
+        f"per cycle: render {st['render']:.2f}, codec {st['codec']:.3f}, registration "
+        f"{st['registration']:.2f}, detection {st['detect']:.2f}, measurement "
+        f"{st['measure']:.3f}); camera moved (registration refused): {fa['camera_moved']}; "
+        f"frames refused by the detector: {fa['refused'] or 0}; judged: {judged}.",
+        f"- false alarms (a measured point the rules give a severity, i.e. an alarm raised or "
+        f"refreshed; nothing in this corridor is within the 15 m protection zone): "
+        f"**{fa['alarms']} cycles**;",
+        f"- cycles with a measured point whose line of sight misses every plant by more than "
+        f"{SIGHT_M:.0f} m (a phantom, alarm or not): {fa['phantoms']} (one-sided 95 % upper "
+        f"bound {1000 * bound_ph:.2f} per 1000);",
+        f"- cycles with any measured candidate (the criterion of (c)): {fa['measured']}; "
+        f"with candidates: {fa['with_candidates']}. Measured points by what they look at:",
+    ]
+    for name, rows in sorted(fa["per_plant"].items(), key=lambda kv: -len(kv[1])):
+        cyc = len({r[0] for r in rows})
+        clr = [r[1] for r in rows]
+        off = [r[2] for r in rows]
+        what = "nothing (phantom)" if name == "none" else name
+        if name != "none":
+            ob = next(p.ob for p in fa["plants"] if p.ob.name == name)
+            what += (
+                f" ({ob.foot_gcs[0]:+.0f}, {ob.foot_gcs[1]:.0f}) m, {ob.height_m:.0f} m high, "
+                f"true clearance {true_clearance(ob, cond):.1f} m at rest"
+            )
+        lines.append(
+            f"  - {what}: {len(rows)} points in {cyc} cycles, measured clearance "
+            f"{min(clr):.1f}-{max(clr):.1f} m (median {statistics.median(clr):.1f}), 3-D "
+            f"distance from the plant median {statistics.median(off):.1f} m, max "
+            f"{max(off):.1f} m" + (";" if name == "none" else " (a far crown's range scatters);")
+        )
+    if not fa["per_plant"]:
+        lines.append("  - none;")
+    lines += [
+        "",
+        f"**Set-up** (seed {fa['seed']}; each cycle's draws come from "
+        "`numpy.random.default_rng([seed, 4, cycle])`):",
+        f"- scene: the demo corridor without its obstacles and poles, plus {len(trees)} edge "
+        f"trees 8-16 m high lining both sides 112-340 m out and {len(shrubs)} shrubs "
+        f"0.8-1.5 m high in the corridor (below the detector's 2 m object threshold); "
+        f"{fa['in_view']} of the {len(fa['plants'])} crowns are in the left view. Each edge "
+        f"tree stands at least {clear_m:.1f} m from every conductor even at full sway: a "
+        f"tree within the detector's reporting distance "
+        f"({StereoParams().max_clearance_m:.0f} m) is a real object to report; beyond it, "
+        "the dense pass may still put a crown just inside and measure it (listed above): a "
+        "true measurement of a real tree, no alarm by the rules, hence not counted as a "
+        "false alarm, but counted separately;",
+        "- moving vegetation: every plant is re-rendered per cycle shifted by its own sway, "
+        "edge trees 0.15-0.45 m at the crown top in the strongest gust, shrubs 0.03-0.08 m, "
+        f"along the wind ({fa['wind_az_deg']:.0f} deg, +- 20 deg per cycle) with a random "
+        "phase per plant, a gust strength 0.3-1 per cycle, and 30 % of it across; the whole "
+        "plant shifts (its trunk's foot too, harsher than a real tree); the references show "
+        "the plants at rest;",
+        f"- PTZ pointing error: each dome lands off its preset by N(0, {LANDING_SIGMA_DEG} deg) "
+        "in pan and tilt, the spread of `sim.ptz_model.SimulatedPTZ`'s preset landings "
+        "(registration accepts up to 0.5 deg). A new pose costs 1-2.5 s to paint, so each "
+        f"dome draws per cycle one of {POSE_POOL} such landings rendered exactly "
+        f"({POSE_POOL**2} pose pairs); median landing "
+        f"{statistics.median(fa['landing_deg']) if fa['landing_deg'] else math.nan:.3f} deg "
+        "off the preset. The cameras are corrected by `capture.registration.reregister` "
+        "against the references as in the daemon's cycle, never given the true pose: "
+        f"registration error median {pct(reg, 50):.2f} px, p99 {pct(reg, 99):.2f} px, max "
+        f"{max(reg, default=math.nan):.2f} px;",
+        f"- codec artefacts: frames and references round-trip through JPEG at quality "
+        f"{JPEG_QUALITY} (`cv2.imencode`/`imdecode`): 8x8 DCT blocking and ringing on every "
+        "frame, coarser than the simulated RTSP stream (quality 85). This OpenCV build has no "
+        "H.264 encoder (only `h264_v4l2m2m`, without a device; mp4v is MPEG-4 Part 2, not "
+        "the dome's codec), so H.264's own artefacts (deblocked 4x4/8x8 blocks, P-frame "
+        "smearing of motion) are not modelled;",
+        "- sensor noise: 2 grey levels per channel, fresh per frame.",
+    ]
+    if fa["events"]:
+        lines += [
+            "",
+            "False alarms and phantoms, every measured point (up to 200):",
+            "",
+            "| cycle | X_gcs (m) | class | clearance (m) | plant in sight (miss m) | "
+            "3-D off it (m) | severity |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for e in fa["events"]:
+            lines.append(
+                f"| {e['cycle']} | {e['X_gcs']} | {e['class']} | {e['clearance_m']:.2f} | "
+                f"{e['plant']} ({e['sight_miss_m']:.1f}) | {e['off_m']:.1f} | "
+                f"{e['severity']} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--parts", default="abcdr", help="a speed, b recall, c simple false "
+                    "alarms, d near tops (a-d together), r realistic false alarms")  # fmt: skip
     ap.add_argument("--fa-seconds", type=float, default=180.0)
+    ap.add_argument("--fa-real-cycles", type=int, default=300)
+    ap.add_argument("--fa-real-seconds", type=float, default=math.inf)
+    ap.add_argument("--fa-real-seed", type=int, default=7)
+    ap.add_argument("--fa-real-jpeg", type=int, default=JPEG_QUALITY, help="0: no codec")
+    ap.add_argument("--fa-real-true-pose", action="store_true", help="skip registration")
+    ap.add_argument("--fa-real-still", action="store_true", help="plants at rest")
     ap.add_argument("--reps", type=int, default=9)
     ap.add_argument("--placements", type=int, default=20)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     args.load = os.getloadavg()
     demo = load_scene("demo")
-    speed = bench_speed(demo, args.reps)
-    recall = bench_recall(demo, args.placements)
-    near = bench_near_tops(demo)
-    fa = bench_false_alarms(demo, args.fa_seconds)
-    text = report(speed, recall, fa, near, args)
+    text = ""
+    if set("abcd") & set(args.parts):
+        speed = bench_speed(demo, args.reps)
+        recall = bench_recall(demo, args.placements)
+        near = bench_near_tops(demo)
+        fa = bench_false_alarms(demo, args.fa_seconds)
+        text += report(speed, recall, fa, near, args)
+    if "r" in args.parts:
+        real = bench_false_alarms_real(
+            demo,
+            args.fa_real_cycles,
+            args.fa_real_seconds,
+            args.fa_real_seed,
+            args.fa_real_jpeg,
+            args.fa_real_true_pose,
+            args.fa_real_still,
+        )
+        text += ("\n" if text else "") + report_real(real, args)
     print(text)
     if args.out is not None:
         args.out.write_text(text)
