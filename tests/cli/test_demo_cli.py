@@ -225,10 +225,12 @@ def _ghosts(demo: Demo) -> list[dict[str, Any]]:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="known defect (issue 5, open): the crane's jib lattice matched a period off can "
-    "make a ghost object in front of it that the floating-object filter keeps (one CI run: "
-    "a critical alarm 18 m up at 148 m, on the ray of the jib at 250 m); docs/benchmarks.md, "
-    "stereo detector, known limits",
+    reason="defect seen once in CI (issue 5): a ghost object in front of the crane's jib (a "
+    "critical alarm 18 m up at 148 m, on the ray of the jib at 250 m). The two ways the "
+    "floating-object filter let such a ghost through are closed (sky below; held up by a "
+    "tree it floats above) and tested on a rendered stand-in in test_stereo_detector.py; "
+    "the demo case itself was not reproduced offline, so this stays non-strict until CI "
+    "runs show it gone",
 )
 def test_no_ghost_alarm_while_the_crane_stands(demo: Demo) -> None:
     assert _ghosts(demo) == []

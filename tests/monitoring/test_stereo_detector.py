@@ -252,6 +252,53 @@ def test_tree_found_with_its_height(
     assert abs(z_top - TREE.height_m) < 0.3
 
 
+# A ghost's stand-in: a box truly in the air 15 m up, 100 m in front of the crane's jib and
+# in line with it in the image, the way a jib lattice matched a period off showed in a demo run
+# (a critical alarm 18 m up at 148 m). Tree T2's crown (x -20, y 170) is within `attach_m`
+# of it in GCS (range noise) but its top is 3 m below the box. A load hung 6 m under the
+# jib (nothing renders its rope) floats against the sky too, but its crane holds it.
+GHOST = Obstacle("ghost", (-12.0, 150.0, 15.0), 2.0, kind="box", width_m=3.0, length_m=3.0)
+T2 = Obstacle("T2", (-20.0, 170.0, 0.0), 12.0, kind="tree", width_m=7.0)
+LOAD = Obstacle("load", (-15.0, 255.0, 14.0), 1.5, kind="box", width_m=2.0, length_m=2.0)
+
+
+def _near(measured: list[Measured], ob: Obstacle, within_m: float) -> list[Measured]:
+    centre = np.asarray(ob.foot_gcs) + [0.0, 0.0, ob.height_m / 2]
+    return [m for m in measured if np.linalg.norm(m.obj.X_gcs - centre) < within_m]
+
+
+def test_an_object_in_the_air_held_by_nothing_is_dropped_and_a_hung_load_kept(
+    demo: Scene,
+    renderer: Renderer,
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+    detector: StereoDetector,
+    conductors: list[Catenary],
+) -> None:
+    crane = _crane(demo)
+    scene = dataclasses.replace(_clear(demo), obstacles=(crane, T2, GHOST, LOAD))
+    inp = _input(references, _render(renderer.with_scene(scene), home_cams, 12), home_cams)
+    measured = _measure(inp, detector.detect(inp), conductors)
+    assert _near(measured, GHOST, 6.0) == [], "the box in the air was reported"
+    assert not _objects_near(detector, GHOST, 6.0)
+    assert _near(measured, LOAD, 4.0), "the load under the jib was dropped"
+    assert min(m.obj.clearance.distance_m for m in measured) < 4.0  # the jib over phase A
+    assert _near(measured, T2, 8.0), "the tree was dropped"
+    # Attached by GCS distance alone (held at any height), T2 would hold the box.
+    loose = StereoDetector(conductors, StereoParams(attach_above_m=math.inf))
+    loose.detect(inp)
+    assert _objects_near(loose, GHOST, 6.0)
+
+
+def _objects_near(det: StereoDetector, ob: Obstacle, within_m: float) -> bool:
+    """Whether the detector reported an object with points within_m of ob's centre."""
+    centre = np.asarray(ob.foot_gcs) + [0.0, 0.0, ob.height_m / 2]
+    return any(
+        float(np.min(np.linalg.norm(o.sample_gcs - centre, axis=1))) < within_m
+        for o in det.last_objects
+    )
+
+
 @pytest.mark.parametrize(
     "obstacle",
     [
@@ -279,12 +326,21 @@ def test_conductors_are_not_objects_because_of_their_band(
     references: dict[str, ReferenceFrame],
     conductors: list[Catenary],
 ) -> None:
-    """Without the band and the opening, the conductors' own points become 'objects'."""
+    """Without the band and the opening, the conductors' own points become 'objects'.
+
+    Against the sky they also float with nothing below them, so the floating-object filter
+    drops them as well: it is switched off here (no share of valid disparities below
+    required) to see the band's own effect, and then on without the band.
+    """
     inp = _input(references, _render(renderer, home_cams, 3), home_cams)
-    bare = StereoDetector(conductors, StereoParams(objects=ObjectParams(band_px=0, open_px=0)))
+    no_band = ObjectParams(band_px=0, open_px=0, float_valid_fraction=0.0)
+    bare = StereoDetector(conductors, StereoParams(objects=no_band))
     bare.detect(inp)
     assert any(o.clearance.distance_m < 0.5 for o in bare.last_objects)
     assert StereoDetector(conductors).detect(inp) == []
+    floats = StereoDetector(conductors, StereoParams(objects=ObjectParams(band_px=0, open_px=0)))
+    floats.detect(inp)
+    assert not any(o.clearance.distance_m < 0.5 for o in floats.last_objects)
 
 
 def _refused(det: StereoDetector, inp: DetectionInput) -> FrameRefused:

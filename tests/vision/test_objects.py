@@ -223,3 +223,22 @@ def test_an_object_hanging_in_front_of_farther_ground_is_floating(
     assert len(objs) == 2 and not any(o.floating for o in objs)
     (mast,) = _objects(_cast(rect, [MAST]), flat, conductors)
     assert not mast.floating
+
+
+def test_an_object_in_the_sky_with_nothing_below_it_is_floating(
+    rect: Rectification, flat: GroundModel, conductors: list[Catenary]
+) -> None:
+    """Above the horizon nothing is matched below a piece 16 m up: no support is seen."""
+    high: Box = (-16.0, -13.0, 200.0, 203.0, 16.0, 19.0)  # the rays below it meet no ground
+    cloud = _cast(rect, [high])
+    (obj,) = _objects(cloud, flat, conductors)
+    assert obj.floating
+    # held up by a mast right under it, it stands
+    (crane,) = _objects(
+        _cast(rect, [high, (-15.5, -14.0, 200.5, 202.0, 0.0, 16.0)]), flat, conductors
+    )
+    assert not crane.floating
+    # with no share of valid disparities required, the sky below cannot tell
+    lax = ObjectParams(float_valid_fraction=0.0)
+    (obj,) = _objects(cloud, flat, conductors, lax)
+    assert not obj.floating

@@ -14,10 +14,13 @@ Per cycle (see `vision.dense`, `vision.ground`, `vision.objects` for each step):
 4. points above the ground model (more than `GroundParams.threshold_m` = 2 m plus 3 sigma),
    inside the corridor's ranges and off the conductors' image band cluster into objects; an
    object farther than `max_clearance_m` from every conductor is not reported, nor is an
-   object floating in front of a farther background (`DetectedObject.floating`) farther than
-   `attach_m` from every object standing on the ground: a lattice matched at the wrong
-   period (a piece of a jib cut off by a conductor's band floats too, but next to its crane;
-   a suspended load hangs under its jib, which is nearer the conductors);
+   object floating in front of a farther background or the sky (`DetectedObject.floating`)
+   that no object standing on the ground holds up (one within `attach_m` in GCS whose top
+   is not more than `attach_above_m` below the floating object): a lattice matched at the
+   wrong period (a piece of a jib cut off by a conductor's band floats too, but beside its
+   mast's top; a suspended load hangs under its jib). Something truly in the air (a
+   balloon, a drone) that nothing holds up is dropped with the ghosts: the detector is for
+   what stands;
 5. per object, least clearance first, its top point and its point of least clearance are
    refined at full size with `vision.epipolar.match_along_epipolar` (drift-corrected cameras,
    depths within a few dense sigmas of the point's and the object's dense depth): the first
@@ -140,6 +143,7 @@ class StereoParams:
     transfer_sigma_px: float = 0.5  # floor of sigma_px for a right pixel transferred by depth
     max_matches: int = 60  # epipolar matches per cycle at most (objects nearest first)
     attach_m: float = 12.0  # a floating object this near a standing one is kept (a jib piece)
+    attach_above_m: float = 1.5  # ... unless it floats higher than this above that one's top
     dense: DenseParams = field(default_factory=DenseParams)
     ground: GroundParams = field(default_factory=GroundParams)
     objects: ObjectParams = field(default_factory=ObjectParams)
@@ -154,6 +158,8 @@ class StereoParams:
             raise ValueError("StereoParams: fractions must lie in [0, 1]")
         if not (0 < self.refine_min_margin < 1 and self.refine_k_sigma > 0):
             raise ValueError("StereoParams: refine_min_margin in (0, 1), refine_k_sigma > 0")
+        if not (self.attach_m >= 0 and self.attach_above_m >= 0):
+            raise ValueError("StereoParams: attach_m and attach_above_m must be >= 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -366,7 +372,7 @@ class StereoDetector:
             p.objects, p.ground,
         )  # fmt: skip
         found = find_objects(cloud, sel, vg.ground, self.conductors, p.objects)
-        floating = _unattached(found, p.attach_m)
+        floating = _unattached(found, p.attach_m, p.attach_above_m)
         if floating:
             logger.info(
                 "view %s: stereo: %d floating objects dropped (dense mismatches): %s",
@@ -567,18 +573,28 @@ class StereoDetector:
         )
 
 
-def _unattached(objects: Sequence[DetectedObject], attach_m: float) -> list[DetectedObject]:
-    """Floating objects farther than attach_m (GCS, m) from every object standing on ground.
+def _unattached(
+    objects: Sequence[DetectedObject], attach_m: float, above_m: float
+) -> list[DetectedObject]:
+    """Floating objects that no object standing on the ground holds up: none within attach_m
+    (GCS, m) whose top is no more than above_m below the floating object's lowest point.
 
-    A piece of a jib the conductors' band cut off floats too, but next to its crane.
+    A piece of a jib the conductors' band cut off floats too, but beside its mast's top; a
+    load hangs below its jib. A lattice matched a period off floats in front of its own
+    object, tens of metres away in range; range noise can bring it within attach_m of a
+    standing tree, but it hangs in the air above that tree's top, which holds nothing there.
     """
-    standing = [o.sample_gcs for o in objects if not o.floating]
-    tree = cKDTree(np.vstack(standing)) if standing else None
+    standing = [(cKDTree(o.sample_gcs), float(o.top.X_gcs[2])) for o in objects if not o.floating]
     out = []
     for o in objects:
         if not o.floating:
             continue
-        if tree is None or float(np.min(tree.query(o.sample_gcs)[0])) > attach_m:
+        lowest_z = float(np.min(o.sample_gcs[:, 2]))
+        held = any(
+            lowest_z <= top_z + above_m and float(np.min(tree.query(o.sample_gcs)[0])) <= attach_m
+            for tree, top_z in standing
+        )
+        if not held:
             out.append(o)
     return out
 

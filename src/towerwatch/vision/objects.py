@@ -77,6 +77,7 @@ class ObjectParams:
     max_objects: int = 32  # the largest this many clusters are measured
     float_m: float = 6.0  # an object whose lowest point is higher may be floating ...
     float_margin: float = 0.1  # ... if right below it the disparities are this much smaller
+    float_valid_fraction: float = 0.2  # ... or fewer than this share of them is valid (sky)
 
     def __post_init__(self) -> None:
         if self.band_px < 0 or self.open_px < 0 or min(self.min_pixels, self.min_piece_pixels) < 1:
@@ -135,9 +136,9 @@ class DetectedObject:
     fill: float  # convex hull over the image box area
     box_left: tuple[float, float, float, float]  # u0, v0, u1, v1, full-size left pixels
     object_class: str
-    floating: bool  # high above the ground with farther background right below it: a
-    # dense mismatch (a lattice seen at the wrong period), a piece of a jib, or something in
-    # the air
+    floating: bool  # high above the ground with farther background or the sky right below
+    # it: a dense mismatch (a lattice seen at the wrong period), a piece of a jib, or
+    # something in the air
     sample_gcs: Array  # up to 256 of its GCS points (m), for distances between objects
     top_in_view: bool  # False: the object reaches the top edge of the image; its top is
     # the highest point seen, the object may be taller
@@ -444,12 +445,14 @@ def _floating(
     lowest_m: float,
     p: ObjectParams,
 ) -> bool:
-    """Whether an object hangs in the air in front of a farther background.
+    """Whether an object hangs in the air in front of a farther background or the sky.
 
     Its lowest point stands more than `float_m` above the ground, and right below its lower
     edge in the image (2-8 px) the valid disparities are mostly smaller than its own (the
-    background is farther): nothing nearer hides a support. A periodic structure matched
-    at the wrong period makes such a ghost; a mast hidden by a nearer tree does not.
+    background is farther), or hardly any is valid (the sky above the horizon): nothing
+    nearer hides a support. A periodic structure matched at the wrong period makes such a
+    ghost; a mast hidden by a nearer tree does not. An object cut off by the canvas's lower
+    edge cannot be judged and is not floating.
     """
     if not lowest_m > p.float_m:
         return False
@@ -461,8 +464,12 @@ def _floating(
     below_r = (bottom[have][:, None] + np.arange(2, 9)[None, :]).ravel()
     below_c = np.repeat(have + c0, 7)
     inside = below_r < h
+    if int(inside.sum()) < 10:
+        return False
     d = cloud.disparity_px[below_r[inside], below_c[inside]]
     d = d[np.isfinite(d)]
+    if d.size < p.float_valid_fraction * int(inside.sum()):
+        return True  # the sky (or nothing matched) right below: no support is seen
     if d.size < 10:
         return False
     own = float(np.median(disp))
