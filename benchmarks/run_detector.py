@@ -34,8 +34,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
+import re
 import statistics
 import sys
 import time
@@ -616,6 +618,8 @@ def bench_false_alarms_real(
         ("cycles", "alarms", "phantoms", "measured", "with_candidates", "camera_moved"), 0
     )
     per_plant: dict[str, list[tuple[int, float, float]]] = {}
+    moved_log: list[tuple[int, list[tuple[str, str, float]]]] = []
+    cycle_s: list[float] = []
     refused: dict[str, int] = {}
     events: list[dict[str, object]] = []
     stage_s: dict[str, list[float]] = {
@@ -639,10 +643,16 @@ def bench_false_alarms_real(
         t1 = time.perf_counter()
         imgs = {s: codec(raw[s], jpeg) for s in SIDES}
         t2 = time.perf_counter()
-        try:  # as the daemon's cycle: each camera re-registered against its reference
-            regs = {s: reregister(refs[s], imgs[s]) for s in SIDES}
-        except CameraMoved:
+        regs, moved = {}, []
+        for s in SIDES:  # as the daemon's cycle: each camera re-registered to its reference
+            try:
+                regs[s] = reregister(refs[s], imgs[s])
+            except CameraMoved as exc:
+                moved.append((s, exc.reason, exc.residual_px))
+        if moved:  # the daemon raises a camera_moved device alarm (warning) and measures nothing
             counts["camera_moved"] += 1
+            moved_log.append((c, moved))
+            cycle_s.append(time.perf_counter() - t0)
             continue
         t3 = time.perf_counter()
         for s in SIDES:
@@ -664,6 +674,7 @@ def bench_false_alarms_real(
             cands = det.detect(inp)
         except FrameRefused as exc:
             refused[exc.reason] = refused.get(exc.reason, 0) + 1
+            cycle_s.append(time.perf_counter() - t0)
             continue
         t4 = time.perf_counter()
         meas = measure(inp, cands, cond) if cands else []
@@ -672,6 +683,7 @@ def bench_false_alarms_real(
             stage_s, (t5 - t0, t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True
         ):
             stage_s[k].append(v)
+        cycle_s.append(t5 - t0)
         counts["with_candidates"] += bool(cands)
         counts["measured"] += bool(meas)
         alarm = phantom = False
@@ -714,6 +726,8 @@ def bench_false_alarms_real(
         "refused": refused,
         "events": events,
         "per_plant": per_plant,
+        "moved": moved_log,
+        "cycle_s": statistics.median(cycle_s) if cycle_s else math.nan,
         "seconds": elapsed,
         "seed": seed,
         "plants": plants,
@@ -922,7 +936,9 @@ def report_real(fa: dict, args: argparse.Namespace) -> str:
     """The realistic false-alarm section."""
     n = fa["cycles"]
     judged = n - fa["camera_moved"] - sum(fa["refused"].values())
-    bound = upper_95(fa["alarms"], judged)
+    false = fa["camera_moved"] + fa["alarms"]  # disjoint: a moved cycle measures nothing
+    bound = upper_95(false, n)
+    bound_cl = upper_95(fa["alarms"], judged)
     bound_ph = upper_95(fa["phantoms"], judged)
     st = fa["stage_s"]
     trees = [p for p in fa["plants"] if p.role == "edge tree"]
@@ -930,8 +946,18 @@ def report_real(fa: dict, args: argparse.Namespace) -> str:
     cond = conductors_of(load_scene("demo"))
     clear_m = min(true_clearance(p.ob, cond) - p.sway_m for p in trees)
     reg = fa["reg_err_px"]
-    rate = 1000 * fa["alarms"] / max(judged, 1)
+    rate = 1000 * false / max(n, 1)
     met = "yes" if bound <= 0.001 else ("not shown" if rate <= 1.0 else "no")
+    sides = [s for _, m in fa["moved"] for s, _, _ in m]
+    resid = [r for _, m in fa["moved"] for _, _, r in m if math.isfinite(r)]
+    reasons: dict[str, int] = {}
+    for _, m in fa["moved"]:
+        for _, why, _ in m:
+            key = re.sub(r"\d+(\.\d+)?", "#", why)  # one key per kind of refusal
+            reasons[key] = reasons.get(key, 0) + 1
+    severities: dict[str, int] = {}
+    for e in fa["events"]:
+        severities[str(e["severity"])] = severities.get(str(e["severity"]), 0) + 1
     cmd = (
         "`nice -n 10 .venv/bin/python benchmarks/run_detector.py --parts r "
         f"--fa-real-cycles {args.fa_real_cycles} --fa-real-seed {fa['seed']}"
@@ -954,18 +980,27 @@ def report_real(fa: dict, args: argparse.Namespace) -> str:
         "| Target | Measured | Met |",
         "|---|---|---|",
         f"| ≤ 1 false alarm per 1000 clear cycles with sensor noise, codec artefacts, PTZ "
-        f"pointing error and moving vegetation | {fa['alarms']} in {judged} judged cycles "
-        f"({rate:.2f} per 1000; one-sided 95 % upper bound {1000 * bound:.2f} per 1000) "
+        f"pointing error and moving vegetation | {false} of {n} cycles raised an alarm "
+        f"({rate:.1f} per 1000; one-sided 95 % upper bound {1000 * bound:.1f} per 1000): "
+        f"{fa['camera_moved']} camera_moved device alarms, {fa['alarms']} clearance alarms "
         f"| {met} |",
         "",
-        f"**Counts.** Cycles run: {n} in {fa['seconds']:.0f} s (median {st['cycle']:.2f} s "
-        f"per cycle: render {st['render']:.2f}, codec {st['codec']:.3f}, registration "
-        f"{st['registration']:.2f}, detection {st['detect']:.2f}, measurement "
-        f"{st['measure']:.3f}); camera moved (registration refused): {fa['camera_moved']}; "
-        f"frames refused by the detector: {fa['refused'] or 0}; judged: {judged}.",
-        f"- false alarms (a measured point the rules give a severity, i.e. an alarm raised or "
-        f"refreshed; nothing in this corridor is within the 15 m protection zone): "
-        f"**{fa['alarms']} cycles**;",
+        f"**Counts.** Cycles run: {n} in {fa['seconds']:.0f} s, median {fa['cycle_s']:.2f} s "
+        f"per cycle (a measured cycle: render {st['render']:.2f}, codec {st['codec']:.3f}, "
+        f"registration {st['registration']:.2f}, detection {st['detect']:.2f}, measurement "
+        f"{st['measure']:.3f}, total {st['cycle']:.2f}).",
+        f"- camera_moved (registration refused, so the daemon raises a camera_moved device "
+        f"alarm, warning, and measures nothing): **{fa['camera_moved']} cycles** "
+        f"(left {sides.count('left')}, right {sides.count('right')}; reasons "
+        f"{reasons or 'none'}; refused residual median {pct(resid, 50):.2f} px, max "
+        f"{max(resid, default=math.nan):.2f} px against the 0.5 px limit);",
+        f"- frames refused by the detector (not measured, no alarm): {fa['refused'] or 0}; "
+        f"judged by the detector: {judged};",
+        f"- clearance false alarms (a measured point the rules give a severity; nothing in "
+        f"this corridor is within the 15 m protection zone): **{fa['alarms']} cycles** of "
+        f"{judged} judged ({1000 * fa['alarms'] / max(judged, 1):.1f} per 1000, one-sided 95 % "
+        f"upper bound {1000 * bound_cl:.1f}); measured points by severity (listed below): "
+        f"{severities or 'none'};",
         f"- cycles with a measured point whose line of sight misses every plant by more than "
         f"{SIGHT_M:.0f} m (a phantom, alarm or not): {fa['phantoms']} (one-sided 95 % upper "
         f"bound {1000 * bound_ph:.2f} per 1000);",
@@ -1061,6 +1096,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=9)
     ap.add_argument("--placements", type=int, default=20)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None, help="(r)'s counts and events")
     args = ap.parse_args()
     args.load = os.getloadavg()
     demo = load_scene("demo")
@@ -1082,6 +1118,10 @@ def main() -> None:
             args.fa_real_still,
         )
         text += ("\n" if text else "") + report_real(real, args)
+        if args.json is not None:
+            keep = {k: v for k, v in real.items() if k not in ("plants", "reg_err_px")}
+            keep["plants"] = [dataclasses.asdict(p) for p in real["plants"]]
+            args.json.write_text(json.dumps(keep, indent=1, default=str))
     print(text)
     if args.out is not None:
         args.out.write_text(text)
