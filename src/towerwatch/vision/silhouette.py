@@ -20,6 +20,11 @@ is fitted with a model of how a lens forms it, over all the lines of pixels that
 boundaries across the rows below it (they run along the image slope of the vertical, which
 the caller gives), then reports the top row and where each side boundary meets it.
 
+Known limit: the band needs a textured background to be told apart from it. Against a flat
+one, a band of the background's colour (a constant fits better than the noisy reference) or a
+vanishing band of unbounded colour (a free thin line at the boundary) slides the boundary by
+up to the band's bound, 3-4 px (strict xfail in tests/vision/test_silhouette.py).
+
 Inputs that are not what the functions take (wrong dtype or shape, frames of different
 sizes, a region outside the image) raise `InputError`; frames that cannot give a trustworthy
 top (nothing changed, no contrast, the object at the image edge or too narrow) raise
