@@ -135,6 +135,37 @@ def test_rendered_wall_points_match_their_projection(
     assert 0.5 < float(np.sqrt(np.mean(z**2))) < 2.0  # sigma_px tells the error's size
 
 
+def test_sigma_px_grows_with_a_difference_between_the_views_that_noise_does_not_explain(
+    renderer: Renderer, cameras: tuple[Camera, Camera]
+) -> None:
+    """The right view carries 2.5x the gray noise the matcher is told of (another sensor,
+    JPEG, lighting): sigma_px from the noise model alone is too small (RMS(e / sigma_px)
+    1.6 here, most sigmas at the 0.1 px floor); scaled by the peak's own residual it still
+    tells the error's size."""
+    left = renderer.render(cameras[0], rng=np.random.default_rng(21))
+    right = renderer.render(cameras[1], rng=np.random.default_rng(22))
+    extra = np.random.default_rng(23).normal(0.0, 5.0, right.shape)
+    right = np.clip(right.astype(np.float64) + extra, 0, 255).astype(np.uint8)
+    g = [np.asarray(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY)) for x in (left, right)]
+    errors, sigmas, residuals = [], [], []
+    for X in _wall_points(cameras):
+        uv_l, uv_r = project(cameras[0], X)[0], project(cameras[1], X)[0]
+        m = match_along_epipolar(g[0], g[1], (uv_l[0], uv_l[1]), *cameras, DEPTHS)
+        if m.uv_right is None:
+            continue
+        errors.append(m.uv_right[0] - uv_r[0])
+        sigmas.append(m.sigma_px)
+        residuals.append(1.0 - m.score)
+    err, sig = np.array(errors), np.array(sigmas)
+    z_rms = float(np.sqrt(np.mean((err / sig) ** 2)))
+    print(f"\n{len(err)} matched with extra noise: RMS(e / sigma_px) {z_rms:.2f}")
+    assert len(err) > 50
+    assert 0.5 < z_rms < 1.3
+    # the noise model alone gives most sigmas at the floor
+    p = MatchParams()
+    assert float(np.median(sig)) > 2.0 * p.min_sigma_px
+
+
 def test_lens_distortion_is_followed_along_the_curve(
     walls_scene: Scene, renderer: Renderer
 ) -> None:

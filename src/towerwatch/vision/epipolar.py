@@ -504,6 +504,24 @@ def _search(
     return _Found(_peak(scores, tops, p.step_px, p), valid, patch)
 
 
+def _excess_residual(score: float, std: float, p: MatchParams) -> float:
+    """How much more the two windows differ at the peak than image noise explains (>= 1).
+
+    With noise n in both images, smoothed by a Gaussian of sigma s (variance n^2 / (4 pi s^2)
+    per pixel, the continuous approximation, at most n^2), a true match scores
+    1 - ZNCC ~ n_s^2 / std^2 for a window of gray std `std`. The ratio of the observed
+    residual to that is a reduced chi-square: about 1 on rendered frames, 1.5 after JPEG at
+    quality 85, and 20 (median) on a real pair, where perspective across the window, lighting
+    and resampling make the views differ by more than sensor noise. sigma_px grows with its
+    square root, as a fit's parameter sigma does with its residual.
+    """
+    s = p.presmooth_px
+    kept = min(1.0, 1.0 / (4.0 * math.pi * s * s)) if s > 0 else 1.0
+    expected = p.noise_gray**2 * kept / max(std * std, 1e-12)
+    observed = max(1.0 - score, 0.0)
+    return max(1.0, observed / expected) if expected > 0 else 1.0
+
+
 def _template(image: Gray, uv: tuple[float, float], params: MatchParams) -> NDArray[np.float32]:
     """The smoothed window (window_px**2,) of image around pixel uv."""
     at = np.array([uv], dtype=np.float64)
@@ -649,8 +667,11 @@ def match_along_epipolar(
     along the curve is sum(g^2) = k N s_w^2 (since 1 - ZNCC(d) ~ d^2 sum(g^2) / (2 N s_w^2)),
     and the SSD-alignment variance is 2 n^2 / sum(g^2); hence
     sigma_px = n sqrt(2 / (k N)) / s_w, floored at params.min_sigma_px (s_w and k are taken
-    on the smoothed images, n on the raw ones; on rendered frames the RMS of error / sigma_px
-    comes out at 0.8-1.0, see the tests).
+    on the smoothed images, n on the raw ones), refused above params.max_sigma_px; then scaled
+    by the square root of the peak's excess residual (`_excess_residual`: how much more the
+    windows differ than noise n explains), so that it also covers what noise does not (on
+    rendered frames the RMS of error / sigma_px comes out at 0.8-1.0, on a real pair 1.3
+    instead of 4.6 with noise alone; see the tests and docs/benchmarks.md).
     """
     p = params if params is not None else MatchParams()
     left, right, (u, v), depths = _validate(left_gray, right_gray, uv_left, depth_range_m)
@@ -716,6 +737,7 @@ def match_along_epipolar(
     sigma = max(sigma, p.min_sigma_px)
     if sigma > p.max_sigma_px:
         return _refuse(f"{FLAT}: sigma {sigma:.2f} px > {p.max_sigma_px} px", peak.score)
+    sigma *= math.sqrt(_excess_residual(peak.score, std, p))
     s_best = float(curve.s_px[peak.index]) + peak.offset_px
     split = _halves_disagree(found, curve, template, peak, p) if p.half_tol_px > 0 else ""
     if split:
