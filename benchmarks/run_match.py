@@ -329,8 +329,10 @@ def real_pair_section(n_queries: int, seed: int) -> str:
     z_rms = float(np.sqrt(np.mean((err[good] / sigma[good]) ** 2)))
     split += (
         f" RMS(error / sigma_px) over the answers within 2 px is {z_rms:.1f} (about 1 on "
-        f"rendered frames): sigma_px models sensor noise only, and real views differ by more "
-        f"(perspective across the window, lighting, resampling)."
+        f"rendered frames). It was 4.2 while sigma_px modelled sensor noise only (commit "
+        f"6786545): real views differ by more (perspective across the window, lighting, "
+        f"resampling), and sigma_px is now scaled by the peak's excess residual over that "
+        f"noise (`vision.epipolar._excess_residual`)."
     )
     reason_text = ", ".join(f"{k} {v}" for k, v in reasons)
     version = skimage.__version__
