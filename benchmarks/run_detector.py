@@ -644,7 +644,7 @@ def bench_false_alarms_real(
         imgs = {s: codec(raw[s], jpeg) for s in SIDES}
         t2 = time.perf_counter()
         regs, moved = {}, []
-        for s in SIDES:  # as the daemon's cycle: each camera re-registered to its reference
+        for s in () if true_pose else SIDES:  # as the daemon: each camera re-registered
             try:
                 regs[s] = reregister(refs[s], imgs[s])
             except CameraMoved as exc:
@@ -655,17 +655,18 @@ def bench_false_alarms_real(
             cycle_s.append(time.perf_counter() - t0)
             continue
         t3 = time.perf_counter()
+        now = datetime.now(UTC)
+        frames = {s: Frame(imgs[s], 1.0, now, 1, s) for s in SIDES}
+        if true_pose:  # ablation: the true cameras, registration skipped
+            cal = StereoCalibration((1920, 1080), cams["left"], cams["right"])
+            R_delta = {s: cams[s].R @ home[s].R.T for s in SIDES}
+        else:
+            cal = StereoCalibration((1920, 1080), regs["left"].camera, regs["right"].camera)
+            R_delta = {s: regs[s].registration.R_delta for s in SIDES}
         for s in SIDES:
             landing_deg.append(angle_deg(cams[s].R, home[s].R))
             f = float(cams[s].K[0, 0])
-            reg_err_px.append(math.radians(angle_deg(regs[s].camera.R, cams[s].R)) * f)
-        now = datetime.now(UTC)
-        frames = {s: Frame(imgs[s], 1.0, now, 1, s) for s in SIDES}
-        cal = StereoCalibration((1920, 1080), regs["left"].camera, regs["right"].camera)
-        R_delta = {s: regs[s].registration.R_delta for s in SIDES}
-        if true_pose:
-            cal = StereoCalibration((1920, 1080), cams["left"], cams["right"])
-            R_delta = {s: cams[s].R @ home[s].R.T for s in SIDES}
+            reg_err_px.append(math.radians(angle_deg(cal.camera(s).R, cams[s].R)) * f)
         inp = DetectionInput(
             "bench", FramePair(frames["left"], frames["right"], 0.0), cal, refs, R_delta,
             60.0, 400.0,
