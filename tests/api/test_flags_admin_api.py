@@ -205,6 +205,8 @@ def test_run_cycle_failures(
         monitor.daemon_error = "daemon stopping"
     response = _run(client, tokens, body)
     assert response.status_code == code, response.text
+    if setup == "busy":  # a scheduled cycle holds the view: come back in a few seconds
+        assert response.headers["Retry-After"] == "5"
     assert count_rows(factory, Cycle) == 0
     with factory() as s:
         assert s.scalars(select(Audit).where(Audit.action == "cycle.run")).all() == []

@@ -267,6 +267,18 @@ def test_the_alarm_resolves_after_the_crane_leaves(demo: Demo) -> None:
     assert crane and all(a["resolved_at"] for a in crane)
 
 
+def _cycle_now(demo: Demo, within_s: float = 90.0) -> Any:
+    """POST /admin/cycles, asked again after Retry-After while a scheduled cycle (or the new
+    calibration's reference capture) holds the view: 409 busy is the API's answer then."""
+    deadline = time.monotonic() + within_s
+    while True:
+        r = demo.post("admin", "/api/v1/admin/cycles", {"view": VIEW})
+        if r.status_code != 409 or time.monotonic() > deadline:
+            return r
+        assert "in a cycle or a reference capture" in r.text, r.text
+        time.sleep(float(r.headers["Retry-After"]))
+
+
 def test_recalibrating_over_standing_alarms_needs_force_and_keeps_seeing_them(
     demo: Demo,
 ) -> None:
@@ -279,7 +291,7 @@ def test_recalibrating_over_standing_alarms_needs_force_and_keeps_seeing_them(
     activated = demo.post("admin", path, None, force="true")
     assert activated.status_code == 200, activated.text
     assert _active_calibration(demo) == new != old
-    cycle = demo.post("admin", "/api/v1/admin/cycles", {"view": VIEW})
+    cycle = _cycle_now(demo)
     assert cycle.status_code == 200, cycle.text
     body = cycle.json()
     assert body["calibration_id"] == new

@@ -84,6 +84,16 @@ SURVEY_BODY = Body(
 )
 
 
+BUSY_RETRY_S = 5  # a scheduled cycle holds the view for seconds: ask the caller back then
+
+
+def _busy(exc: CycleBusy) -> HTTPException:
+    """409 for a view in a cycle or a reference capture, with when to try again."""
+    return HTTPException(
+        status.HTTP_409_CONFLICT, str(exc) or "view busy", {"Retry-After": str(BUSY_RETRY_S)}
+    )
+
+
 @contextmanager
 def _daemon_answers(view: str) -> Iterator[None]:
     """The daemon's refusals of a view request as HTTP: unknown view 404, busy 409, else 503."""
@@ -92,7 +102,7 @@ def _daemon_answers(view: str) -> Iterator[None]:
     except UnknownView as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no view {view}") from exc
     except CycleBusy as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+        raise _busy(exc) from exc
     except MonitorError as exc:  # CaptureFailed among them: the cameras could not deliver
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
 
@@ -244,7 +254,7 @@ def activate_calibration_route(
         logger.warning("calibration %d not activated: %s", calibration_id, exc)
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     except CycleBusy as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc) or "view busy") from exc
+        raise _busy(exc) from exc
     except (CaptureFailed, ActivationFailed, MonitorError) as exc:
         logger.warning("calibration %d not activated: %s", calibration_id, exc)
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
