@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from towerwatch.devices.base import DeviceInfo
+from towerwatch.geometry.camera import Camera
 from towerwatch.sim.control_server import ControlServer
 from towerwatch.sim.faults import Faults
 from towerwatch.sim.isapi_server import IsapiDeviceInfo, IsapiServer
@@ -33,6 +34,8 @@ STREAM_PATH = "/Streaming/Channels/101"
 # Port layout from base_port: per camera ONVIF +0, ISAPI +1, RTSP +2 (right camera +10);
 # the control endpoint is base_port + 20.
 PORT_STEP = 10
+# While a new pose is painted, how often the stream looks where the head points now.
+_REPOSE_POLL_S = 0.05
 
 
 @dataclass
@@ -68,6 +71,8 @@ class SimulatedCamera:
         self.spec = spec
         self.faults = Faults()
         self._box = box
+        self._paint_lock = threading.Lock()
+        self._paints: dict[tuple[object, ...], threading.Event] = {}
         self._rng = np.random.default_rng([seed, 0 if side == "left" else 1])
         home = preset_position(spec)
         self.ptz = SimulatedPTZ(
@@ -119,12 +124,46 @@ class SimulatedCamera:
         )
 
     def frame(self) -> NDArray[np.uint8]:
-        """The picture the dome sees now (BGR)."""
-        cam = camera_at(self.spec, self.ptz.position())
-        with self._box.lock:
-            renderer = self._box.renderer
-        # While the head moves every frame is a new pose: draw a cheap draft, not a full render.
-        return renderer.render(cam, rng=self._rng, draft=self.ptz.moving())
+        """The picture the dome sees now (BGR).
+
+        A rest pose's first full frame is painted on a worker thread (about 1 s, 8-25 s on two
+        loaded cores) and the stream waits for it, as a dome's first frame after a move is
+        late; but when the head moves on meanwhile, the picture follows the head (a draft
+        while it moves, the cached frame where it rests). Painting on this thread sent the
+        pose the head had left seconds after it left: after a preset drift ended, the daemon
+        saw the drifted view, or no frame at all, for cycles (issue 6).
+        """
+        while True:
+            cam = camera_at(self.spec, self.ptz.position())
+            with self._box.lock:
+                renderer = self._box.renderer
+            # While the head moves every frame is a new pose: a cheap draft, not a full render.
+            moving = self.ptz.moving()
+            if moving or renderer.has_frame(cam):
+                return renderer.render(cam, rng=self._rng, draft=moving)
+            if self._painting(renderer, cam).wait(_REPOSE_POLL_S) and not renderer.has_frame(cam):
+                # The paint failed: paint here, so that the stream counts and logs the error.
+                return renderer.render(cam, rng=self._rng)
+
+    def _painting(self, renderer: Renderer, cam: Camera) -> threading.Event:
+        """The paint of cam's full frame in flight (started here if none is); set when done."""
+        key = (id(renderer), *(a.tobytes() for a in (cam.K, cam.dist, cam.R, cam.t)))
+        with self._paint_lock:
+            done = self._paints.get(key)
+            if done is not None:
+                return done
+            done = self._paints[key] = threading.Event()
+
+        def paint() -> None:
+            try:
+                renderer.static_frame(cam)
+            finally:
+                with self._paint_lock:
+                    self._paints.pop(key, None)
+                done.set()
+
+        threading.Thread(target=paint, name=f"paint-{self.side}", daemon=True).start()
+        return done
 
     def snapshot_jpeg(self) -> bytes:
         """One JPEG of the current view."""

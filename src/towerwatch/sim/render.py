@@ -136,6 +136,10 @@ class Renderer:
         same = _look(scene) == self._shared.key
         return Renderer(scene, self._cache_size, self._shared if same else None)
 
+    def has_frame(self, camera: Camera) -> bool:
+        """Whether the full frame at this pose is painted (rendering it costs only the noise)."""
+        return self._frames.get(_camera_key(camera)) is not None
+
     def static_frame(self, camera: Camera, draft: bool = False) -> Image:
         """The noise-free frame (read-only, cached by pose) the camera sees."""
         key = _camera_key(camera)
