@@ -138,17 +138,16 @@ def test_top_and_sides_within_hundredths(name: str) -> None:
     assert np.all(np.abs(err[1:] + 0.25) > SIDE_TOL_PX)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: on a flat background the boundary's offset and its band trade off "
-    "(a band of the background's colour, which fits better than the noisy reference, or a "
-    "vanishing band of unbounded colour, a free thin line at the boundary): sides up to 3.5 px "
-    "and the top up to 1.8 px off",
-)
-def test_flat_background() -> None:
-    """A box against an even grey background (sky, snow, asphalt): the easiest case by eye."""
-    box = BOXES["leaning left"]  # measured: top -1.82 px, left side -3.46 px
-    ref, cur = frames(box, seed=len("leaning left"), texture=0.0)
+@pytest.mark.parametrize("name", sorted(BOXES))
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_flat_background(name: str, seed: int) -> None:
+    """A box against an even grey background (sky, snow, asphalt): the easiest case by eye.
+
+    Without texture behind it, a band of the background's colour or a band too thin to see
+    with a colour running off could slide the boundary by up to the band's width (3.5 px on
+    the sides, 1.8 px on the top before the colours were bounded and such a band dropped)."""
+    box = BOXES[name]
+    ref, cur = frames(box, seed=seed, texture=0.0)
     err = errors(silhouette_top(ref, cur, region_of(box), box.du_dv), box)
     assert abs(err[0]) < TOP_TOL_PX, err
     assert np.all(np.abs(err[1:]) < SIDE_TOL_PX), err

@@ -20,10 +20,11 @@ is fitted with a model of how a lens forms it, over all the lines of pixels that
 boundaries across the rows below it (they run along the image slope of the vertical, which
 the caller gives), then reports the top row and where each side boundary meets it.
 
-Known limit: the band needs a textured background to be told apart from it. Against a flat
-one, a band of the background's colour (a constant fits better than the noisy reference) or a
-vanishing band of unbounded colour (a free thin line at the boundary) slides the boundary by
-up to the band's bound, 3-4 px (strict xfail in tests/vision/test_silhouette.py).
+The colours are held within 0-255 (a thin band's colour could run off and act as a free line
+at the boundary: seen in some top-row fits of the paper scene). Against a flat background a
+band is kept only on evidence (see `fit_boundary`): there a band of the background's colour,
+or a thin one of an extreme colour, trades off against the offset and slid the boundary by
+up to its width (3.5 px before this rule).
 
 Inputs that are not what the functions take (wrong dtype or shape, frames of different
 sizes, a region outside the image) raise `InputError`; frames that cannot give a trustworthy
@@ -51,6 +52,8 @@ Image = NDArray[np.uint8]
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 _KERNEL_RADIUS = 3  # the blur kernel's half width, px: 2 sigma at the largest blur fitted
 BLUR_RANGE_PX = (0.3, 1.5)  # the blur (Gaussian sigma) the fits search and accept
+MAX_BAND_PX = 4.0  # the widest band (a side face seen obliquely) a boundary fit allows
+MIN_FLAT_BAND_PX = 1.0  # ... and the narrowest against a flat background
 
 
 class SilhouetteRefused(InputError):
@@ -153,7 +156,8 @@ def fit_boundary(
     line j sees the boundary at offset + shifts[j] (see the module's docstring for the model).
     `first_inside` is a rough first object pixel per line; the fit reads n_out pixels outside
     it and n_in inside (plus the blur kernel's reach), which must lie on the lines. The search
-    runs over the offset, the band width and, unless `blur_px` is given, the blur.
+    runs over the offset, the band width (0-MAX_BAND_PX) and, unless `blur_px` is given, the
+    blur; against a flat background the band is kept only on evidence.
     """
     cur, ref, shifts = _check_lines(cur, ref, shifts, side, first_inside)
     _check_blur(blur_px)
@@ -184,28 +188,85 @@ def fit_boundary(
             [_blur_lines((1.0 - outer) * bg[..., c], kernel) for c in range(channels)], -1
         )
         # obs = blur(band share) c_band + blur(object share) c_obj[line] + blur(rest of bg)
-        A = np.zeros((n * m, n + 1))
-        A[:, 0] = a_band
-        A[np.arange(n * m), 1 + line_of] = a_obj
         Y = obs_flat - rest.reshape(-1, channels)
-        coef = np.linalg.lstsq(A, Y, rcond=None)[0]
-        r: Array = (A @ coef - Y).ravel()
+        coef = _colours(a_band, a_obj.reshape(n, m), Y.reshape(n, m, channels))
+        fit = a_band[:, None] * coef[0] + a_obj[:, None] * coef[1 + line_of]
+        r: Array = (fit - Y).ravel()
         return r, coef
 
+    def fitted(min_band_px: float, max_band_px: float) -> Boundary:
+        lo = np.array([e0 - 3.0, min_band_px, BLUR_RANGE_PX[0]])
+        hi = np.array([e0 + 3.0, max(max_band_px, min_band_px + 1e-9), BLUR_RANGE_PX[1]])
+        # the cost has kinks where the boundary crosses pixel edges: start from a coarse grid
+        grid = [
+            np.array([e, w, 0.6])[:k]
+            for e in np.arange(e0 - 2.0, e0 + 2.01, 0.25)
+            for w in (0.0, 0.75, 1.5, 2.5)
+            if min_band_px <= w <= max_band_px
+        ]
+        p0 = min(grid, key=lambda p: float(np.sum(solve(p)[0] ** 2)))
+        res = least_squares(lambda p: solve(p)[0], p0, bounds=(lo[:k], hi[:k]), diff_step=1e-3)
+        blur = float(res.x[2]) if blur_px is None else blur_px
+        rms = float(np.sqrt(np.mean(res.fun**2)))
+        return Boundary(float(res.x[0]), float(res.x[1]) if max_band_px > 0 else 0.0, blur, rms)
+
     e0 = float(np.median(np.asarray(first_inside) - shifts)) - 0.5 * side
-    lo = np.array([e0 - 3.0, 0.0, BLUR_RANGE_PX[0]])
-    hi = np.array([e0 + 3.0, 4.0, BLUR_RANGE_PX[1]])
     k = 3 if blur_px is None else 2
-    # the cost has kinks where the boundary crosses pixel edges: start from a coarse grid
-    grid = [
-        np.array([e, w, 0.6])[:k]
-        for e in np.arange(e0 - 2.0, e0 + 2.01, 0.25)
-        for w in (0.0, 0.75, 1.5, 2.5)
-    ]
-    p0 = min(grid, key=lambda p: float(np.sum(solve(p)[0] ** 2)))
-    res = least_squares(lambda p: solve(p)[0], p0, bounds=(lo[:k], hi[:k]), diff_step=1e-3)
-    blur = float(res.x[2]) if blur_px is None else blur_px
-    return Boundary(float(res.x[0]), float(res.x[1]), blur, float(np.sqrt(np.mean(res.fun**2))))
+    with_band = fitted(0.0, MAX_BAND_PX)
+    outside = bg[:, : n_out + radius].reshape(-1, channels)
+    if with_band.band_px <= 0.0 or float(outside.std(axis=0).mean()) > 3.0 * max(
+        with_band.rms, 1.0
+    ):
+        return with_band  # a textured background tells a band from the boundary's position
+    # Against a flat background a band trades off against the offset and slides the boundary
+    # by up to its width, so there it is kept only on evidence: not of the background's
+    # colour behind it (such a band fits the current frame better than the noisy reference
+    # does, and is background), and lowering the sum of squares by more than chance would:
+    # the Bayesian information criterion for its 1 + channels parameters (width, colour),
+    # plus the reference's own noise over its area (about half the residual variance where
+    # the background is read from the reference), which any constant there removes. A band
+    # under a pixel wide cannot be told from the blur and the offset there at all.
+    with_band = fitted(MIN_FLAT_BAND_PX, MAX_BAND_PX)
+    x = side * (idx - (with_band.offset_px + shifts[:, None]))
+    share = (_pixel_coverage(x) - _pixel_coverage(x - with_band.band_px))[:, radius:-radius]
+    coef = solve(np.array([with_band.offset_px, with_band.band_px, with_band.blur_px])[:k])[1]
+    behind = (share[..., None] * bg[:, radius:-radius]).sum(axis=(0, 1)) / float(share.sum())
+    like_background = np.all(np.abs(coef[0] - behind) <= 3.0 * max(with_band.rms, 1.0))
+    without = fitted(0.0, 0.0)
+    n_res = obs_flat.size
+    noise2 = max(with_band.rms, 1e-6) ** 2
+    gain = n_res * (without.rms**2 - with_band.rms**2)
+    by_chance = (math.log(n_res) * (1 + channels) + 0.5 * float(share.sum()) * channels) * noise2
+    return with_band if gain > by_chance and not like_background else without
+
+
+def _colours(a_band: Array, a_obj: Array, Y: Array) -> Array:
+    """Band colour (row 0) and each line's object colour (rows 1..n) that best explain Y
+    (lines, pixels, channels) as a_band c_band + a_obj c_obj[line], within grey levels 0-255.
+
+    Least squares over both, then, where the band's colour leaves 0-255 (a band too thin to
+    be seen, whose colour would otherwise run off and act as a free line at the boundary), the
+    band's colour is held at the bound and the object colours solved again.
+    """
+    n, m, channels = Y.shape
+    band = a_band.reshape(n, m)
+    # normal equations of the block structure: one band column, one object column per line
+    s_oo = np.einsum("lp,lp->l", a_obj, a_obj)  # (n,)
+    s_bo = np.einsum("lp,lp->l", band, a_obj)
+    s_bb = float(np.sum(band * band))
+    y_o = np.einsum("lp,lpc->lc", a_obj, Y)  # (n, channels)
+    y_b = np.einsum("lp,lpc->c", band, Y)
+    safe = np.where(s_oo > 1e-12, s_oo, 1.0)
+    # eliminate the object colours: (s_bb - sum s_bo^2 / s_oo) c_b = y_b - sum s_bo y_o / s_oo
+    schur = s_bb - float(np.sum(np.where(s_oo > 1e-12, s_bo * s_bo / safe, 0.0)))
+    rhs = y_b - np.sum(np.where(s_oo[:, None] > 1e-12, s_bo[:, None] * y_o / safe[:, None], 0), 0)
+    c_band = rhs / schur if schur > 1e-9 else np.zeros(channels)
+    c_band = np.clip(c_band, 0.0, 255.0)
+    c_obj = np.where(
+        s_oo[:, None] > 1e-12, (y_o - s_bo[:, None] * c_band[None, :]) / safe[:, None], 0.0
+    )
+    out: Array = np.vstack([c_band[None, :], np.clip(c_obj, 0.0, 255.0)])
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
