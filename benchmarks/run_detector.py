@@ -48,6 +48,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import beta
 
 sys.path.insert(0, str(Path(__file__).parent))
 from machine import machine  # noqa: E402
@@ -920,17 +921,12 @@ def report(speed: dict, recall: dict, fa: dict, near: dict, args: argparse.Names
 
 
 def upper_95(n_events: int, n: int) -> float:
-    """One-sided 95 % upper bound of a rate from n_events in n trials (exact binomial)."""
+    """One-sided 95 % upper bound of a rate from n_events in n trials (Clopper-Pearson)."""
     if n <= 0:
         return math.nan
     if n_events >= n:
         return 1.0
-    lo, hi = n_events / n, 1.0
-    for _ in range(60):  # bisect P(X <= n_events | p) = 0.05
-        mid = (lo + hi) / 2
-        cdf = sum(math.comb(n, k) * mid**k * (1 - mid) ** (n - k) for k in range(n_events + 1))
-        lo, hi = (mid, hi) if cdf > 0.05 else (lo, mid)
-    return hi
+    return float(beta.ppf(0.95, n_events + 1, n - n_events))  # 3/n (rule of three) at 0
 
 
 def report_real(fa: dict, args: argparse.Namespace) -> str:
@@ -1118,11 +1114,11 @@ def main() -> None:
             args.fa_real_true_pose,
             args.fa_real_still,
         )
-        text += ("\n" if text else "") + report_real(real, args)
-        if args.json is not None:
-            keep = {k: v for k, v in real.items() if k not in ("plants", "reg_err_px")}
+        if args.json is not None:  # first: the figures survive a failing report
+            keep = {k: v for k, v in real.items() if k != "plants"}
             keep["plants"] = [dataclasses.asdict(p) for p in real["plants"]]
             args.json.write_text(json.dumps(keep, indent=1, default=str))
+        text += ("\n" if text else "") + report_real(real, args)
     print(text)
     if args.out is not None:
         args.out.write_text(text)
