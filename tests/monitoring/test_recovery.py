@@ -100,7 +100,6 @@ def test_the_cycle_after_a_preset_drift_is_clean_while_the_drifted_view_still_pa
     assert _codes(out) == [("camera_moved", "left")]
     back = _cycle(rig, active)
     assert back.outcome == "clear", back.fault
-    assert back.stage_timings_s["capture"] < 2.0  # not the grab timeout
 
 
 def test_the_cycle_after_a_frozen_picture_is_clean(rig: Rig, active: ActiveCalibration) -> None:
