@@ -31,6 +31,7 @@ from towerwatch.vision.epipolar import (
 
 Gray = NDArray[np.uint8]
 DEPTHS = (25.0, 500.0)
+SCALED = MatchParams(residual_sigma=True)  # sigma_px scaled by the peak's excess residual
 # fronto-parallel textured walls (x, y of the face centre, width), 14 m tall, side by side
 WALLS = ((-7.8, 60.0, 6.0), (-3.0, 100.0, 8.0), (7.5, 150.0, 9.0), (31.0, 250.0, 18.0))
 WALL_HEIGHT_M = 14.0
@@ -147,23 +148,27 @@ def test_sigma_px_grows_with_a_difference_between_the_views_that_noise_does_not_
     extra = np.random.default_rng(23).normal(0.0, 5.0, right.shape)
     right = np.clip(right.astype(np.float64) + extra, 0, 255).astype(np.uint8)
     g = [np.asarray(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY)) for x in (left, right)]
-    errors, sigmas, residuals = [], [], []
+    errors, sigmas, plain_sigmas = [], [], []
     for X in _wall_points(cameras):
         uv_l, uv_r = project(cameras[0], X)[0], project(cameras[1], X)[0]
-        m = match_along_epipolar(g[0], g[1], (uv_l[0], uv_l[1]), *cameras, DEPTHS)
+        m = match_along_epipolar(g[0], g[1], (uv_l[0], uv_l[1]), *cameras, DEPTHS, SCALED)
         if m.uv_right is None:
             continue
+        plain = match_along_epipolar(g[0], g[1], (uv_l[0], uv_l[1]), *cameras, DEPTHS)
+        assert plain.uv_right == m.uv_right and plain.sigma_px <= m.sigma_px
         errors.append(m.uv_right[0] - uv_r[0])
         sigmas.append(m.sigma_px)
-        residuals.append(1.0 - m.score)
+        plain_sigmas.append(plain.sigma_px)
     err, sig = np.array(errors), np.array(sigmas)
     z_rms = float(np.sqrt(np.mean((err / sig) ** 2)))
     print(f"\n{len(err)} matched with extra noise: RMS(e / sigma_px) {z_rms:.2f}")
     assert len(err) > 50
     assert 0.5 < z_rms < 1.3
-    # the noise model alone gives most sigmas at the floor
+    # the noise model alone gives most sigmas at the floor, and too small ones
     p = MatchParams()
     assert float(np.median(sig)) > 2.0 * p.min_sigma_px
+    assert float(np.median(plain_sigmas)) == p.min_sigma_px
+    assert float(np.sqrt(np.mean((err / np.array(plain_sigmas)) ** 2))) > 1.4
 
 
 def test_lens_distortion_is_followed_along_the_curve(

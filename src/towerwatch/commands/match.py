@@ -5,8 +5,10 @@ the answer is `{"matches": [{"id": .., "right": [u, v] or null, "score": .., "si
 "reason": ..}]}`, in the order of the queries. `null` means "no reliable match" and `reason`
 says why (textureless window, ambiguous, outside the depth range, left-right check ...; null
 when matched); a wrong match is worse than none. `score` is the ZNCC of the best peak (null
-when there was none) and `sigma_px` the match's 1-sigma along the epipolar line (noise only:
-see `towerwatch.vision.epipolar.match_along_epipolar`).
+when there was none) and `sigma_px` the match's 1-sigma along the epipolar line: from the
+image noise and the peak's sharpness, scaled by how much more the two windows differ than
+that noise explains (`MatchParams.residual_sigma`; see
+`towerwatch.vision.epipolar.match_along_epipolar`).
 
 Each query is matched by `vision.epipolar.match_along_epipolar`, which follows the exact
 epipolar curve of the left pixel in the right image, lens distortion included, and scores
@@ -47,7 +49,7 @@ from towerwatch.formats.calibration_file import calibration_from_dict
 from towerwatch.formats.values import parse_vector
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.errors import InputError
-from towerwatch.vision.epipolar import EpipolarMatch, match_along_epipolar
+from towerwatch.vision.epipolar import EpipolarMatch, MatchParams, match_along_epipolar
 
 _DEFAULT_NEAR_DISPARITY = 0.5  # x image width: the default range starts where disparity is this
 _DEFAULT_FAR_DISPARITY_PX = 0.01  # ... and ends here, effectively infinity
@@ -178,8 +180,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ids, uvs, depths = parse_queries(read_json(args.queries, "queries"), cal.image_size)
     left, right = read_pair(args.left_image, args.right_image, cal.image_size)
     near_far = depths if depths is not None else default_depth_range(cal)
+    params = MatchParams(residual_sigma=True)  # images from anywhere: noise is not all
     matches = [
-        _answer(qid, match_along_epipolar(left, right, uv, cal.left, cal.right, near_far))
+        _answer(qid, match_along_epipolar(left, right, uv, cal.left, cal.right, near_far, params))
         for qid, uv in zip(ids, uvs, strict=True)
     ]
     return {

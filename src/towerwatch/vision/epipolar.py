@@ -120,6 +120,9 @@ class MatchParams:
     half_tol_px: float = 0.5  # half-windows' mean peak this close to the peak (0: no check) ...
     max_slant_px: float = 3.0  # ... and the two of a pair this close to each other ...
     half_reach_px: float = 3.0  # ... searched this far either side of it (see DEPTH_EDGE)
+    # sigma_px also scaled by the peak's excess residual (`_excess_residual`); off in the
+    # daemon's own matching until its far-object sigmas are checked (see the module notes)
+    residual_sigma: bool = False
 
     def __post_init__(self) -> None:
         if self.window_px < 3 or self.window_px % 2 == 0:
@@ -667,11 +670,18 @@ def match_along_epipolar(
     along the curve is sum(g^2) = k N s_w^2 (since 1 - ZNCC(d) ~ d^2 sum(g^2) / (2 N s_w^2)),
     and the SSD-alignment variance is 2 n^2 / sum(g^2); hence
     sigma_px = n sqrt(2 / (k N)) / s_w, floored at params.min_sigma_px (s_w and k are taken
-    on the smoothed images, n on the raw ones), refused above params.max_sigma_px; then scaled
-    by the square root of the peak's excess residual (`_excess_residual`: how much more the
-    windows differ than noise n explains), so that it also covers what noise does not (on
-    rendered frames the RMS of error / sigma_px comes out at 0.8-1.0, on a real pair 1.3
-    instead of 4.6 with noise alone; see the tests and docs/benchmarks.md).
+    on the smoothed images, n on the raw ones), refused above params.max_sigma_px. With
+    params.residual_sigma (as `towerwatch match` does) it is then scaled by the square root
+    of the peak's excess residual (`_excess_residual`: how much more the windows differ than
+    noise n explains), so that it also covers what noise does not. On rendered frames the RMS
+    of error / sigma_px comes out at 0.8-1.0 either way; on a real pair (Middlebury) 1.2
+    scaled and 4.2 from noise alone (see the tests and docs/benchmarks.md).
+
+    The daemon's own matching keeps noise-only sigmas for now: scaled, a crane jib's lattice
+    at 250-300 m (a window half sky or far hills, whose parallax differs from the jib's)
+    scores residuals far above noise, and its clearance sigma passes the rules' 1 m limit, so
+    the soak's far placements went unmeasured; whether those points' errors are really that
+    large is not yet checked.
     """
     p = params if params is not None else MatchParams()
     left, right, (u, v), depths = _validate(left_gray, right_gray, uv_left, depth_range_m)
@@ -737,7 +747,8 @@ def match_along_epipolar(
     sigma = max(sigma, p.min_sigma_px)
     if sigma > p.max_sigma_px:
         return _refuse(f"{FLAT}: sigma {sigma:.2f} px > {p.max_sigma_px} px", peak.score)
-    sigma *= math.sqrt(_excess_residual(peak.score, std, p))
+    if p.residual_sigma:
+        sigma *= math.sqrt(_excess_residual(peak.score, std, p))
     s_best = float(curve.s_px[peak.index]) + peak.offset_px
     split = _halves_disagree(found, curve, template, peak, p) if p.half_tol_px > 0 else ""
     if split:
