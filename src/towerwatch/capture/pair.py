@@ -1,9 +1,10 @@
 """Synchronized left/right pairs from two frame readers, within a skew limit, after a given time.
 
 The grabber looks only at each reader's latest frame and waits on the camera whose frame is
-older: a newer frame from that camera is the only thing that can shrink the skew. Frames that
-arrived before `after_mono` (the moment both PTZs settled), repeat the previous picture, or
-come from a reader the watchdog calls frozen are never paired.
+older: a newer frame from that camera is the only thing that can shrink the skew. Frames
+captured before `after_mono` (the moment both PTZs settled; arrival time less the frame's
+`delay_s`, so a frame held up on its way counts as old as it is), repeat the previous picture,
+or come from a reader the watchdog calls frozen are never paired.
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ class PairGrabber:
     def _fresh(reader: FrameReader, after_mono: float) -> Frame | None:
         """The reader's latest frame if it may be paired, else None."""
         frame = reader.latest()
-        if frame is None or frame.t_mono < after_mono or frame.repeated:
+        if frame is None or frame.t_mono - frame.delay_s < after_mono or frame.repeated:
             return None
         return None if reader.health().state is StreamState.FROZEN else frame
 

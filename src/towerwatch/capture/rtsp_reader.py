@@ -5,7 +5,9 @@ every blocking call. The reader thread publishes only live frames: right after a
 hands out frames it buffered while probing, and their arrival time says nothing about when they
 were captured, so a frame is published only once its lag behind the stream clock (arrival time
 minus `CAP_PROP_POS_MSEC`) stops shrinking. `Frame.t_mono` is the arrival time of a live frame:
-capture time plus a transport and decode latency that is about equal for both cameras.
+capture time plus a transport and decode latency that is about equal for both cameras; a frame
+held up on the way (a busy encoder or link) also carries `delay_s`, its lag beyond the quickest
+of the last LAG_WINDOW_FRAMES, so that it counts as old as it is.
 
 A watchdog thread derives the state (connecting, streaming, stalled, frozen, down) from the
 timestamps and logs every change. A stalled stream is ended by FFmpeg's read timeout and
@@ -21,6 +23,7 @@ import socket
 import threading
 import time
 import zlib
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -36,6 +39,9 @@ FFMPEG_OPTIONS_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
 # rtsp_transport: RTP interleaved on the RTSP connection (no UDP ports, no loss on loopback).
 # fpsprobesize: do not read 20 frames at open to guess the frame rate (2 s at 10 fps).
 FFMPEG_DEFAULTS = {"rtsp_transport": "tcp", "fpsprobesize": "0"}
+# Live frames whose lag (arrival minus stream clock) gives the quickest recent delivery: 5 s
+# at 10 fps, short against any clock drift between camera and host.
+LAG_WINDOW_FRAMES = 50
 _ENV_LOCK = threading.Lock()
 
 
@@ -59,6 +65,10 @@ class Frame:
     seq: int
     camera: str = ""
     repeated: bool = False  # same picture as the frame before (cheap checksum)
+    # How much later than the stream's quickest recent frames it arrived, by the stream clock:
+    # the frame was captured about t_mono - delay_s (a frame held up in an encoder or a busy
+    # link keeps its capture time; the pair grabber judges `after_mono` by it).
+    delay_s: float = 0.0
 
     def __repr__(self) -> str:
         shape = "x".join(str(n) for n in self.image.shape)
@@ -402,6 +412,7 @@ class RtspReader:
     def _stream(self, cap: cv2.VideoCapture) -> bool:
         """Read until the stream fails or stop; True if any live frame was published."""
         prev_lag_s: float | None = None
+        recent_lags_s: deque[float] = deque(maxlen=LAG_WINDOW_FRAMES)
         published = False
         while not self._stop.is_set():
             ok, image = cap.read()
@@ -420,6 +431,8 @@ class RtspReader:
             prev_lag_s = lag_s
             if not live:
                 continue  # buffered during the open: its arrival time is not its capture time
+            recent_lags_s.append(lag_s)
+            delay_s = lag_s - min(recent_lags_s)
             checksum = picture_checksum(image)
             with self._cond:
                 repeated = checksum == self._checksum
@@ -429,7 +442,7 @@ class RtspReader:
                 self._link_has_frame = True
                 self._seq += 1
                 self._progress_mono = t_mono
-                self._latest = Frame(image, t_mono, t_utc, self._seq, self.name, repeated)
+                self._latest = Frame(image, t_mono, t_utc, self._seq, self.name, repeated, delay_s)
                 self._cond.notify_all()
             published = True
         return published
