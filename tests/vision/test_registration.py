@@ -155,6 +155,33 @@ def test_a_crane_moving_in_the_view_does_not_bias_it(
     assert reg.inliers < reg.tracked  # the crane's corners were outliers
 
 
+def test_trees_swaying_a_fraction_of_a_pixel_do_not_fail_it(
+    renderer: Renderer, spec: CameraSpec, demo: Scene, reference: tuple[Camera, Image]
+) -> None:
+    """Wind moves every tree by 2-5 cm (about 0.4-1.5 px at 130-320 m): its corners fall
+    inside the fixed RANSAC threshold (1.5 px), and kept they pushed the residual past its
+    0.5 px limit (the clear-corridor false-alarm benchmark: 1480 of 3000 cycles refused as
+    camera_moved). The refinement's threshold follows the inliers' own scatter instead."""
+    ref_cam, ref_img = reference
+    rng = np.random.default_rng(5)
+    swayed = []
+    for o in demo.obstacles:
+        if o.kind == "tree":
+            dx, dy = rng.uniform(0.02, 0.05, 2) * rng.choice([-1.0, 1.0], 2)
+            o = dataclasses.replace(o, foot_gcs=(o.foot_gcs[0] + dx, o.foot_gcs[1] + dy, 0.0))
+        swayed.append(o)
+    scene = dataclasses.replace(demo, obstacles=tuple(swayed))
+    cur_cam = _offset(spec, 0.03, -0.02)
+    cur = renderer.with_scene(scene).render(cur_cam, np.random.default_rng(8))
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
+    assert reg.ok, reg.reason
+    assert angle_between_rotations_deg(reg.R_delta, _true_delta(ref_cam, cur_cam)) < TOLERANCE_DEG
+    # with the refinement held at the RANSAC threshold, the swaying corners stay in
+    fixed = RegistrationParams(min_inlier_px=1.5)
+    loose = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist, params=fixed)
+    assert loose.residual_px > reg.residual_px
+
+
 def test_a_large_unknown_change_is_refused_with_its_size(
     renderer: Renderer, spec: CameraSpec, reference: tuple[Camera, Image]
 ) -> None:

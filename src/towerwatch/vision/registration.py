@@ -38,7 +38,9 @@ class RegistrationParams:
     max_sigma_deg: float = 0.002  # 1-sigma of the worst-determined rotation component
     min_inliers: int = 40
     min_inlier_fraction: float = 0.3  # of the tracked corners
-    inlier_px: float = 1.5  # RANSAC and refinement inlier threshold, pixels
+    inlier_px: float = 1.5  # RANSAC inlier threshold, pixels; the refinement's at most this ...
+    min_inlier_px: float = 0.25  # ... and at least this (3 sigma of the inliers' scatter between)
+    refine_rounds: int = 5
     max_corners: int = 1500
     min_corner_eig: float = 2e-3  # cv2.cornerMinEigenVal (block 7) a corner needs; sky is ~1e-4
     min_distance_px: int = 12  # between selected corners
@@ -342,11 +344,17 @@ def estimate_rotation(
     R = hyps[int(np.argmax(counts))]
     inl = err[int(np.argmax(counts))] < p.inlier_px
     JtJ = np.eye(3)
-    for _ in range(3):
+    for _ in range(p.refine_rounds):
         if inl.sum() < 3:
             break
         R, JtJ = _refine(K, R, b_ref[inl], ideal_cur[inl])
-        inl = np.linalg.norm(_predict(K, R, b_ref) - ideal_cur, axis=1) < p.inlier_px
+        err_px = np.linalg.norm(_predict(K, R, b_ref) - ideal_cur, axis=1)
+        # Tighten to 3 sigma of the inliers' own scatter (the median of a 2-D Gaussian's
+        # distance is 1.18 sigma per axis): corners on swaying crowns move a fraction of
+        # the fixed RANSAC threshold, and kept, they would make a sound rotation look bad.
+        sigma_axis_px = float(np.median(err_px[inl])) / 1.1774
+        threshold = min(p.inlier_px, max(p.min_inlier_px, 3.0 * sigma_axis_px))
+        inl = err_px < threshold
     n_in = int(inl.sum())
     res = np.linalg.norm(_predict(K, R, b_ref[inl]) - ideal_cur[inl], axis=1)
     residual = float(np.sqrt(np.mean(res**2))) if n_in else math.nan
