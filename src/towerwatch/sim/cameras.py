@@ -24,7 +24,7 @@ from towerwatch.sim.isapi_server import IsapiDeviceInfo, IsapiServer
 from towerwatch.sim.onvif_server import OnvifServer
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.ptz_model import SimPreset, SimulatedPTZ
-from towerwatch.sim.render import Renderer
+from towerwatch.sim.render import Renderer, camera_key
 from towerwatch.sim.rtsp_server import RtspServer
 from towerwatch.sim.scene import CameraSpec, Obstacle, Scene
 
@@ -72,7 +72,7 @@ class SimulatedCamera:
         self.faults = Faults()
         self._box = box
         self._paint_lock = threading.Lock()
-        self._paints: dict[tuple[object, ...], threading.Event] = {}
+        self._paints: dict[tuple[int, bytes], threading.Event] = {}
         self._rng = np.random.default_rng([seed, 0 if side == "left" else 1])
         home = preset_position(spec)
         self.ptz = SimulatedPTZ(
@@ -147,7 +147,7 @@ class SimulatedCamera:
 
     def _painting(self, renderer: Renderer, cam: Camera) -> threading.Event:
         """The paint of cam's full frame in flight (started here if none is); set when done."""
-        key = (id(renderer), *(a.tobytes() for a in (cam.K, cam.dist, cam.R, cam.t)))
+        key = (id(renderer), camera_key(cam))
         with self._paint_lock:
             done = self._paints.get(key)
             if done is not None:

@@ -36,7 +36,8 @@ from towerwatch.sim.render_objects import _draw_crown, _fill, _Poly, _primitives
 from towerwatch.sim.scene import Scene
 
 
-def _camera_key(cam: Camera) -> bytes:
+def camera_key(cam: Camera) -> bytes:
+    """The pose's cache key: the camera's parameters, byte for byte."""
     return b"".join(np.ascontiguousarray(a).tobytes() for a in (cam.K, cam.dist, cam.R, cam.t))
 
 
@@ -138,11 +139,11 @@ class Renderer:
 
     def has_frame(self, camera: Camera) -> bool:
         """Whether the full frame at this pose is painted (rendering it costs only the noise)."""
-        return self._frames.get(_camera_key(camera)) is not None
+        return self._frames.get(camera_key(camera)) is not None
 
     def static_frame(self, camera: Camera, draft: bool = False) -> Image:
         """The noise-free frame (read-only, cached by pose) the camera sees."""
-        key = _camera_key(camera)
+        key = camera_key(camera)
         cache = self._drafts if draft else self._frames
         frame = cache.get(key)
         if frame is None:
@@ -180,7 +181,7 @@ class Renderer:
         )  # full-size pixel -> scaled pixel (pixel centres)
         ideal = Camera.trusted(S @ camera.K, np.zeros(5), camera.R, camera.t)
         textures = self._shared.textures()
-        bg_key = _camera_key(ideal)
+        bg_key = camera_key(ideal)
         background = self._shared.backgrounds.get(bg_key)
         if background is None:
             background = _background(ideal, size, self._scene, textures)
