@@ -88,6 +88,7 @@ SIDES = ("left", "right")
 LIMITS = default_threshold_tree(220)
 WARN_M = {k: LIMITS[k]["warning"]["clearance_3d_m"] for k in ("crane", "tree")}
 ON_OBJECT_M = 2.0
+REACH_PX = 4.0  # a measured top this close beside a member takes that member's point as truth
 
 
 def log(msg: str) -> None:
@@ -237,11 +238,20 @@ def samples(segments: list[tuple[Array, Array]], step_m: float = 0.25) -> Array:
     return np.vstack(pts)
 
 
-def true_point_on_ray(cam: Camera, uv: tuple[float, float], ob: Obstacle) -> Array | None:
-    """Where the pixel's ray first passes within a member's radius and 1.5 px of its axis."""
+def true_point_on_ray(
+    cam: Camera, uv: tuple[float, float], ob: Obstacle
+) -> tuple[Array, float] | None:
+    """(point, pixels off) of the measured pixel's truth on the crane, or None.
+
+    Where the pixel's ray first passes within a member's radius and 1.5 px of its axis
+    (pixels off 0); else, for a pixel just beside the silhouette (a top snapped to the sky
+    edge), the point of the member that passes nearest the ray within REACH_PX, with the
+    pixels between the ray and that member's outline.
+    """
     C = cam.center_gcs
     d = rays_gcs(cam, np.array([uv]))[0]
     best: tuple[float, Array] | None = None
+    nearest: tuple[float, Array] | None = None
     for a, b, r in crane_members(ob):
         e = b - a
         # closest approach between the ray C + s d and the segment a + t e
@@ -254,11 +264,18 @@ def true_point_on_ray(cam: Camera, uv: tuple[float, float], ob: Obstacle) -> Arr
         t_seg = float(np.clip(t_seg, 0.0, 1.0))
         q = a + t_seg * e
         s_ray = float((q - C) @ d)
+        if s_ray <= 0:
+            continue
         gap = float(np.linalg.norm(C + s_ray * d - q))
-        footprint = 1.5 * s_ray / cam.focal_px  # a pixel and a half at that range
-        if gap <= r + footprint and s_ray > 0 and (best is None or s_ray < best[0]):
+        px_m = s_ray / cam.focal_px  # a pixel at that range
+        if gap <= r + 1.5 * px_m and (best is None or s_ray < best[0]):
             best = (s_ray, C + s_ray * d)
-    return None if best is None else best[1]
+        off_px = max(gap - r, 0.0) / px_m
+        if off_px <= REACH_PX and (nearest is None or off_px < nearest[0]):
+            nearest = (off_px, q)
+    if best is not None:
+        return best[1], 0.0
+    return None if nearest is None else (nearest[1], nearest[0])
 
 
 def distance_to_object(X: Array, ob: Obstacle) -> float:
@@ -782,9 +799,10 @@ def bench_near_tops(demo: Scene) -> dict[str, object]:
                 continue
             top = max(on, key=lambda m: m.obj.X_gcs[2])
             X = np.asarray(top.obj.X_gcs)
-            truth = true_point_on_ray(inp.calibration.left, top.uv_left, ob)
-            row = {"y": y, "x": x, "found": True, "top_z": float(X[2]), "on_ray": truth is not None}
-            if truth is not None:
+            hit = true_point_on_ray(inp.calibration.left, top.uv_left, ob)
+            row = {"y": y, "x": x, "found": True, "top_z": float(X[2]), "on_ray": hit is not None}
+            if hit is not None:
+                truth, row["off_px"] = hit
                 row["dz"] = float(X[2] - truth[2])
                 row["dX"] = float(np.linalg.norm(X - truth))
                 row["dclr"] = (
@@ -895,27 +913,30 @@ def report(speed: dict, recall: dict, fa: dict, near: dict, args: argparse.Names
         "",
         "**(d) 20 m crane tops 40-120 m away** (wide variant of the demo view, zoom 1.5, "
         "corridor 30-200 m). Truth of a measured point: where its left pixel's ray first meets "
-        "a rendered crane member. dz and dX: measured minus that point; clearance error: "
+        "a rendered crane member (painted far to near in pieces of at most 1 m); for a pixel "
+        f"just beside the outline (within {REACH_PX:.0f} px: a top snapped to the sky edge), the "
+        "point of the member nearest its ray. dz and dX: measured minus that point; clearance error: "
         "clearance of the measured point minus that of the true point; top: the highest "
         "measured point of the crane (the rendered apex stands at 20 m + a member radius, "
         f"~0.06 m). dz median {pct(dz, 50):+.3f} m (p5 {pct(dz, 5):+.3f}, p95 "
         f"{pct(dz, 95):+.3f}); absolute clearance error median {pct(dclr, 50):.3f} m, p95 "
         f"{pct(dclr, 95):.3f} m.",
         "",
-        "| y (m) | x (m) | top z (m) | true z at its pixel (m) | dz (m) | dX (m) | clearance error (m) |",
-        "|---|---|---|---|---|---|---|",
+        "| y (m) | x (m) | top z (m) | true z at its pixel (m) | pixel off the outline (px) "
+        "| dz (m) | dX (m) | clearance error (m) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in near["rows"]:
         if not r["found"]:
-            lines.append(f"| {r['y']:.0f} | {r['x']:.0f} | not measured | | | | |")
+            lines.append(f"| {r['y']:.0f} | {r['x']:.0f} | not measured | | | | | |")
         elif not r["on_ray"]:
             lines.append(
-                f"| {r['y']:.0f} | {r['x']:.0f} | {r['top_z']:.2f} | ray misses the crane | | | |"
+                f"| {r['y']:.0f} | {r['x']:.0f} | {r['top_z']:.2f} | ray misses the crane | | | | |"
             )
         else:
             lines.append(
                 f"| {r['y']:.0f} | {r['x']:.0f} | {r['top_z']:.2f} | {r['true_z']:.2f} | "
-                f"{r['dz']:+.3f} | {r['dX']:.2f} | {r['dclr']:+.3f} |"
+                f"{r['off_px']:.1f} | {r['dz']:+.3f} | {r['dX']:.2f} | {r['dclr']:+.3f} |"
             )
     lines += ["", LIMITS]
     return "\n".join(lines) + "\n"

@@ -20,6 +20,8 @@ from towerwatch.sim.observe import pole_markers
 from towerwatch.sim.render_common import F32, NEAR_M, Array, _bgr, _f32, _unit
 from towerwatch.sim.scene import Obstacle, Scene
 
+CRANE_PIECE_M = 1.0  # longest piece of a crane member painted at one depth (m)
+
 
 @dataclass(frozen=True)
 class _Poly:
@@ -164,7 +166,11 @@ def _cuboid(
 
 
 def _crane(pj: _Projector, ob: Obstacle, colour: F32, sun: Array) -> list[_Prim]:
-    """A tower crane: lattice mast, jib and counter-jib, ballast, cab, trolley line and hook."""
+    """A tower crane: lattice mast, jib and counter-jib, ballast, cab, trolley line and hook.
+
+    Painted far to near piece by piece, so a front member hides the ones behind it (in the
+    order they were listed a jib chord 3 m behind a mast member was painted over it).
+    """
     foot = np.asarray(ob.foot_gcs, dtype=np.float64)
     w = max(ob.width_m, 0.3)
     top = ob.height_m - w  # the jib's lower chords; its upper chord nearly reaches height_m
@@ -175,12 +181,22 @@ def _crane(pj: _Projector, ob: Obstacle, colour: F32, sun: Array) -> list[_Prim]
     z = np.array([0.0, 0.0, 1.0])
     r = max(0.04 * w, 0.03)
     dark = colour * np.float32(0.7)
-    out: list[_Prim] = []
+    parts: list[tuple[float, list[_Prim]]] = []  # (depth, primitives), painted far to near
 
     def member(a: Array, b: Array, radius: float = r, c: F32 = dark) -> None:
-        poly = pj.segment(a, b, radius, c)
-        if poly is not None:
-            out.append(poly)
+        # pieces of at most CRANE_PIECE_M, each at its own depth: a lattice's members cross
+        # one another, and one long member (a jib chord) has no single depth to sort it by
+        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / CRANE_PIECE_M))
+        e = (b - a) / n
+        lap = _unit(e) * radius  # pieces overlap by a radius: no seam where they meet
+        for i in range(n):
+            p, q = a + i * e, a + (i + 1) * e
+            poly = pj.segment(p - lap if i else p, q + lap if i < n - 1 else q, radius, c)
+            if poly is not None:
+                parts.append((pj.depth((p + q) / 2.0), [poly]))
+
+    def solid(polys: list[_Poly], centre: Array) -> None:
+        parts.append((pj.depth(centre), list(polys)))
 
     corners = [
         foot + (sx * side + sy * fwd) * (w / 2.0) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))
@@ -216,24 +232,17 @@ def _crane(pj: _Projector, ob: Obstacle, colour: F32, sun: Array) -> list[_Prim]
     member(apex, head + 0.8 * w * z + 0.7 * jib * fwd, 0.6 * r)
     member(apex, head + 0.8 * w * z - 0.3 * jib * fwd, 0.6 * r)
     ballast = head - 0.3 * jib * 0.85 * fwd - 1.6 * z
-    out.extend(_cuboid(pj, ballast, 1.4 * w, 2.0, 1.6, ob.azimuth_deg, _bgr((130, 130, 126)), sun))
-    out.extend(
-        _cuboid(
-            pj,
-            head + (w / 2 + 0.6) * side - 1.8 * z,
-            1.2,
-            1.6,
-            1.6,
-            ob.azimuth_deg,
-            _bgr((210, 210, 200)),
-            sun,
-        )
-    )
+    grey = _bgr((130, 130, 126))
+    solid(_cuboid(pj, ballast, 1.4 * w, 2.0, 1.6, ob.azimuth_deg, grey, sun), ballast + 0.8 * z)
+    cab = head + (w / 2 + 0.6) * side - 1.8 * z
+    white = _bgr((210, 210, 200))
+    solid(_cuboid(pj, cab, 1.2, 1.6, 1.6, ob.azimuth_deg, white, sun), cab + 0.8 * z)
     trolley = head + 0.6 * jib * fwd
     hook = trolley - max(0.55 * top, 1.0) * z
     member(trolley, hook, 0.02, _bgr((40, 40, 40)))
-    out.extend(_cuboid(pj, hook - 0.5 * z, 0.5, 0.5, 0.5, ob.azimuth_deg, dark, sun))
-    return out
+    solid(_cuboid(pj, hook - 0.5 * z, 0.5, 0.5, 0.5, ob.azimuth_deg, dark, sun), hook - 0.25 * z)
+    parts.sort(key=lambda g: -g[0])
+    return [prim for _, prims in parts for prim in prims]
 
 
 def _obstacle(pj: _Projector, ob: Obstacle, seq: int, sun: Array) -> list[_Prim]:
