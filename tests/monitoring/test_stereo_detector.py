@@ -22,7 +22,7 @@ from towerwatch.capture.rtsp_reader import Frame
 from towerwatch.devices.base import PTZPosition
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera
-from towerwatch.geometry.conductor import Catenary, nearest_clearance
+from towerwatch.geometry.conductor import Catenary, Clearance, nearest_clearance
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.monitoring.measure import Measured, depth_range_m, measure_candidates
 from towerwatch.monitoring.stereo_detector import (
@@ -32,11 +32,12 @@ from towerwatch.monitoring.stereo_detector import (
     FrameRefused,
     StereoDetector,
     StereoParams,
+    _attach,
 )
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import CameraSpec, Obstacle, PoleGrid, Scene, load_scene
-from towerwatch.vision.objects import ObjectParams
+from towerwatch.vision.objects import DetectedObject, ObjectParams, ObjectPoint
 
 Array = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -218,7 +219,14 @@ def test_crane_found_and_its_top_measured(
     )
     assert max(off) < ON_OBJECT_M
     assert abs(top[2] - crane.height_m) < TOP_TOLERANCE_M
-    assert np.hypot(top[0] - CRANE_FOOT[0], top[1] - CRANE_FOOT[1]) < 2.0
+    # the standing object's own top is the mast's apex (a jib piece the dense match cut off
+    # floats beside it and may measure as high)
+    standing = [f"stereo:{o.index}" for o in detector.last_objects if not o.floating]
+    mast = np.array([m.obj.X_gcs for m in measured if m.candidate.group in standing])
+    apex = mast[int(np.argmax(mast[:, 2]))]
+    assert abs(apex[2] - crane.height_m) < TOP_TOLERANCE_M
+    assert np.hypot(apex[0] - CRANE_FOOT[0], apex[1] - CRANE_FOOT[1]) < 2.0
+    assert {o.object_class for o in detector.last_objects} == {"crane"}
     assert abs(got_min - true_min) < 0.5
 
 
@@ -288,6 +296,34 @@ def test_an_object_in_the_air_held_by_nothing_is_dropped_and_a_hung_load_kept(
     loose = StereoDetector(conductors, StereoParams(attach_above_m=math.inf))
     loose.detect(inp)
     assert _objects_near(loose, GHOST, 6.0)
+
+
+def _blob(
+    k: int, cls: str, floating: bool, points_gcs: list[tuple[float, float, float]]
+) -> DetectedObject:
+    """A detected object made of the given GCS points (only what `_attach` reads is real)."""
+    X = np.array(points_gcs, dtype=np.float64)
+    top = ObjectPoint(X[int(np.argmax(X[:, 2]))], (0.0, 0.0), (0.0, 0.0), 10.0)
+    clr = Clearance("A", 20.0, 0.0, 20.0, np.zeros(3))
+    return DetectedObject(
+        k, len(X), top, top, clr, (), (), 100.0, 100.0, float(X[:, 2].max()), 5.0, 0.5,
+        (0.0, 0.0, 1.0, 1.0), cls, floating, X, True,
+    )  # fmt: skip
+
+
+def test_a_held_piece_takes_its_holders_class_and_an_unheld_one_is_dropped() -> None:
+    """A jib piece cut off its mast (shaped like a tree) is the crane's; a box in the air above
+    a tree's top, within reach of it, holds on to nothing."""
+    mast = _blob(0, "crane", False, [(0.0, 100.0, z) for z in np.linspace(0.0, 20.0, 21)])
+    tree = _blob(1, "tree", False, [(30.0, 100.0, z) for z in np.linspace(0.0, 9.0, 10)])
+    jib = _blob(2, "tree", True, [(x, 100.0, 19.0) for x in np.linspace(3.0, 12.0, 10)])
+    box = _blob(3, "other", True, [(33.0, 100.0, z) for z in (14.0, 15.0)])
+    kept, dropped = _attach([mast, tree, jib, box], attach_m=12.0, above_m=1.5)
+    assert [o.index for o in kept] == [0, 1, 2] and [o.index for o in dropped] == [3]
+    assert kept[2].object_class == "crane" and jib.object_class == "tree"
+    # held at any height, the tree holds the box, and the box becomes a tree's
+    kept, dropped = _attach([mast, tree, jib, box], attach_m=12.0, above_m=math.inf)
+    assert dropped == [] and kept[3].object_class == "tree"
 
 
 def _objects_near(det: StereoDetector, ob: Obstacle, within_m: float) -> bool:

@@ -372,7 +372,7 @@ class StereoDetector:
             p.objects, p.ground,
         )  # fmt: skip
         found = find_objects(cloud, sel, vg.ground, self.conductors, p.objects)
-        floating = _unattached(found, p.attach_m, p.attach_above_m)
+        kept, floating = _attach(found, p.attach_m, p.attach_above_m)
         if floating:
             logger.info(
                 "view %s: stereo: %d floating objects dropped (dense mismatches): %s",
@@ -382,11 +382,7 @@ class StereoDetector:
             )
         objects = [
             replace(o, index=k)
-            for k, o in enumerate(
-                o
-                for o in found
-                if o not in floating and o.clearance.distance_m <= p.max_clearance_m
-            )
+            for k, o in enumerate(o for o in kept if o.clearance.distance_m <= p.max_clearance_m)
         ]
         self.last_objects = tuple(objects)
         timings["objects"] = time.perf_counter() - t
@@ -573,30 +569,40 @@ class StereoDetector:
         )
 
 
-def _unattached(
+def _attach(
     objects: Sequence[DetectedObject], attach_m: float, above_m: float
-) -> list[DetectedObject]:
-    """Floating objects that no object standing on the ground holds up: none within attach_m
-    (GCS, m) whose top is no more than above_m below the floating object's lowest point.
+) -> tuple[list[DetectedObject], list[DetectedObject]]:
+    """(kept, dropped): a floating object is dropped unless a standing object holds it up,
+    one within attach_m (GCS, m) whose top is no more than above_m below the floating
+    object's lowest point. A held object is part of what holds it and takes its class (the
+    nearest holder's): a jib piece cut off its mast is the crane's, whatever its own shape.
 
-    A piece of a jib the conductors' band cut off floats too, but beside its mast's top; a
-    load hangs below its jib. A lattice matched a period off floats in front of its own
-    object, tens of metres away in range; range noise can bring it within attach_m of a
-    standing tree, but it hangs in the air above that tree's top, which holds nothing there.
+    A piece of a jib the conductors' band (or a gap in the dense match) cut off floats too,
+    but beside its mast's top; a load hangs below its jib. A lattice matched a period off
+    floats in front of its own object, tens of metres away in range; range noise can bring it
+    within attach_m of a standing tree, but it hangs in the air above that tree's top, which
+    holds nothing there.
     """
-    standing = [(cKDTree(o.sample_gcs), float(o.top.X_gcs[2])) for o in objects if not o.floating]
-    out = []
+    standing = [(o, cKDTree(o.sample_gcs)) for o in objects if not o.floating]
+    kept: list[DetectedObject] = []
+    dropped: list[DetectedObject] = []
     for o in objects:
         if not o.floating:
+            kept.append(o)
             continue
         lowest_z = float(np.min(o.sample_gcs[:, 2]))
-        held = any(
-            lowest_z <= top_z + above_m and float(np.min(tree.query(o.sample_gcs)[0])) <= attach_m
-            for tree, top_z in standing
-        )
-        if not held:
-            out.append(o)
-    return out
+        gaps = [
+            (float(np.min(tree.query(o.sample_gcs)[0])), s)
+            for s, tree in standing
+            if lowest_z <= float(s.top.X_gcs[2]) + above_m
+        ]
+        near = [gs for gs in gaps if gs[0] <= attach_m]
+        if near:
+            holder = min(near, key=lambda gs: gs[0])[1]
+            kept.append(replace(o, object_class=holder.object_class))
+        else:
+            dropped.append(o)
+    return kept, dropped
 
 
 def _midpoint(
