@@ -38,7 +38,9 @@ import json
 import math
 import os
 import re
+import shutil
 import statistics
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -81,6 +83,7 @@ from towerwatch.vision.dense import (  # noqa: E402
     reduce,
     sgbm_matcher,
 )
+from towerwatch.vision.epipolar import MatchParams  # noqa: E402
 
 Array = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -474,6 +477,9 @@ def bench_false_alarms(demo: Scene, seconds: float) -> dict[str, object]:
 
 LANDING_SIGMA_DEG = 0.03  # sim.ptz_model.SimulatedPTZ's default spread of a preset landing
 JPEG_QUALITY = 75  # coarser than the simulated RTSP stream's 85 (sim/rtsp_server.py)
+H264_KBPS = 4096  # a DS-2DE4220IW-D main stream's default bit rate at 1080p25
+H264_CLIP = 5  # frames encoded per picture: an I-frame, then P-frames; the last is used
+H264_EXTRA_NOISE = 1.0  # fresh sensor noise per clip frame, grey levels (on the render's 2)
 POSE_POOL = 20  # exactly rendered landings per dome (a new pose costs ~1-2.5 s to paint)
 CLEAR_MARGIN_M = 0.5  # edge trees stand this far beyond the detector's reporting distance
 SIGHT_M = 1.0  # a measured point whose line of sight passes this near a plant looks at it
@@ -546,6 +552,49 @@ def codec(image: Image, quality: int = JPEG_QUALITY) -> Image:
     return np.asarray(cv2.imdecode(buf, cv2.IMREAD_COLOR), dtype=np.uint8)
 
 
+def ffmpeg_exe() -> str:
+    """The system ffmpeg (the Makefile's system-deps installs it), with libx264, or exit."""
+    exe = shutil.which("ffmpeg")
+    if exe is None:
+        sys.exit("--fa-real-codec h264 needs ffmpeg with libx264 on PATH (make system-deps)")
+    return exe
+
+
+def h264(image: Image, kbps: int, seed: list[int]) -> Image:
+    """An H.264 stream's picture of a still scene: the last of H264_CLIP frames (the image with
+    fresh sensor noise each, H264_EXTRA_NOISE grey levels) through libx264 at a constant kbps,
+    1080p25, one I-frame then P-frames (no B-frames), as a dome's main stream sends; decoded
+    back with ffmpeg. A P-frame of a noisy still scene is what a grab takes mid-GOP: the noise
+    is partly frozen from earlier frames, partly coded coarsely, blocks of 4-16 px."""
+    h, w = image.shape[:2]
+    rng = np.random.default_rng(seed)
+    clip = [
+        np.clip(image + rng.normal(0.0, H264_EXTRA_NOISE, image.shape), 0, 255).astype(np.uint8)
+        for _ in range(H264_CLIP)
+    ]
+    exe = ffmpeg_exe()
+    # 4:2:0 conversions by OpenCV (BT.601, rounded) both ways: ffmpeg's own swscale path
+    # darkened the picture by 1.4-2.8 grey levels even with a lossless encode
+    yuv = b"".join(cv2.cvtColor(f, cv2.COLOR_BGR2YUV_I420).tobytes() for f in clip)
+    raw = ["-f", "rawvideo", "-pix_fmt", "yuv420p", "-s", f"{w}x{h}", "-r", "25"]
+    enc = subprocess.run(
+        [exe, "-v", "error", *raw, "-i", "pipe:0", "-c:v", "libx264", "-preset", "veryfast",
+         "-profile:v", "main", "-bf", "0", "-g", "50",
+         "-b:v", f"{kbps}k", "-maxrate", f"{kbps}k", "-bufsize", f"{2 * kbps}k",
+         "-f", "h264", "pipe:1"],
+        input=yuv, capture_output=True, check=True,
+    )  # fmt: skip
+    dec = subprocess.run(
+        [exe, "-v", "error", "-f", "h264", "-i", "pipe:0", "-f", "rawvideo", "-pix_fmt",
+         "yuv420p", "pipe:1"],
+        input=enc.stdout, capture_output=True, check=True,
+    )  # fmt: skip
+    frames = np.frombuffer(dec.stdout, np.uint8).reshape(-1, h * 3 // 2, w)
+    if len(frames) != H264_CLIP:
+        raise RuntimeError(f"h264 round trip gave {len(frames)} frames, not {H264_CLIP}")
+    return np.asarray(cv2.cvtColor(frames[-1], cv2.COLOR_YUV2BGR_I420), dtype=np.uint8)
+
+
 def landings(scene: Scene, rng: np.random.Generator) -> dict[str, list[Camera]]:
     """POSE_POOL true cameras per dome, each landing off its preset by N(0, sigma) per axis."""
     out: dict[str, list[Camera]] = {}
@@ -597,12 +646,18 @@ def bench_false_alarms_real(
     jpeg: int = JPEG_QUALITY,
     true_pose: bool = False,
     still: bool = False,
+    h264_kbps: int = 0,
 ) -> dict[str, object]:
     """Clear-corridor cycles as the daemon sees them: see `report_real`.
 
-    For finding causes: `jpeg` 0 skips the codec, `true_pose` gives the detector the true
+    `h264_kbps` > 0: frames and references go through H.264 at that rate (`h264`) instead of
+    JPEG. For finding causes: `jpeg` 0 skips the codec, `true_pose` gives the detector the true
     cameras instead of the registered ones, `still` keeps the plants at rest.
     """
+
+    def through_codec(image: Image, key: list[int]) -> Image:
+        return h264(image, h264_kbps, key) if h264_kbps > 0 else codec(image, jpeg)
+
     scene = clear(demo)
     cond = conductors_of(demo)
     plants = vegetation(cond, seed)
@@ -613,7 +668,9 @@ def bench_false_alarms_real(
     home = cams_of(rest)
     refs = {
         s: ReferenceFrame(
-            s, home[s], codec(base.render(home[s], np.random.default_rng([seed, 0, k])), jpeg)
+            s,
+            home[s],
+            through_codec(base.render(home[s], np.random.default_rng([seed, 0, k])), [seed, 0, k]),
         )
         for k, s in enumerate(SIDES)
     }
@@ -659,7 +716,7 @@ def bench_false_alarms_real(
         r = base.with_scene(dataclasses.replace(rest, obstacles=tuple(now_plants)))
         raw = {s: r.render(cams[s], rng) for s in SIDES}
         t1 = time.perf_counter()
-        imgs = {s: codec(raw[s], jpeg) for s in SIDES}
+        imgs = {s: through_codec(raw[s], [seed, 4, c, k]) for k, s in enumerate(SIDES)}
         t2 = time.perf_counter()
         regs, moved = {}, []
         for s in () if true_pose else SIDES:  # as the daemon: each camera re-registered
@@ -812,6 +869,80 @@ def bench_near_tops(demo: Scene) -> dict[str, object]:
             rows.append(row)
             log(f"near top {x, y}: {row}")
     return {"rows": rows}
+
+
+# --- (s) sigma on far lattices ---------------------------------------------------------------
+
+
+def bench_sigma(demo: Scene, n: int) -> dict[str, object]:
+    """Refined points on (b)'s cranes: true error against sigma, without and with the matcher's
+    residual scaling (`MatchParams.residual_sigma`, off in the daemon)."""
+    cams = cams_of(demo)
+    base = Renderer(clear(demo))
+    refs_img = render(base, cams, 0)
+    refs = {s: ReferenceFrame(s, cams[s], refs_img[s]) for s in SIDES}
+    cond = conductors_of(demo)
+    dets = {
+        "noise only (daemon)": StereoDetector(cond),
+        "residual-scaled": StereoDetector(
+            cond, StereoParams(match=MatchParams(residual_sigma=True))
+        ),
+    }
+    rows: dict[str, list[dict[str, float]]] = {k: [] for k in dets}
+    for k, ob in enumerate(placements(demo, cond, n, seed=11)):
+        if ob.kind != "crane":
+            continue
+        imgs = render(base.with_scene(dataclasses.replace(clear(demo), obstacles=(ob,))), cams, k)
+        inp = make_input(refs, imgs, cams, (60.0, 400.0))
+        for name, det in dets.items():
+            for m in measure(inp, det.detect(inp), cond):
+                hit = true_point_on_ray(inp.calibration.left, m.uv_left, ob)
+                if m.candidate.uv_right is None or hit is None:
+                    continue
+                X = np.asarray(m.obj.X_gcs)
+                rows[name].append(
+                    {
+                        "y": float(ob.foot_gcs[1]),
+                        "err_m": float(np.linalg.norm(X - hit[0])),
+                        "sigma_m": float(np.linalg.norm(m.sigma_gcs_m)),
+                        "dclr_m": m.obj.clearance.distance_m
+                        - nearest_clearance(cond, hit[0]).distance_m,
+                        "sigma_clr_m": m.obj.clearance.sigma_distance_m,
+                        "sigma_px": m.sigma_px,
+                    }
+                )
+        log(f"sigma: placement {k} done")
+    return {"rows": rows}
+
+
+def report_sigma(sig: dict) -> str:
+    lines = [
+        "**(s) Sigma of refined points on far lattices** (`benchmarks/run_detector.py --parts s`): "
+        "the refined points of (b)'s cranes (170-330 m), truth as in (d). 3-D: distance to "
+        "the true point against the norm of the point's GCS sigma; clearance: measured minus "
+        "the true point's clearance against the clearance sigma.",
+        "",
+        "| sigma | points | 3-D error median / p90 (m) | 3-D sigma median (m) | RMS error/sigma 3-D "
+        "| within 3 sigma | clearance error median (m) | clearance sigma median (m) "
+        "| RMS error/sigma clearance | within 3 sigma | sigma_px median |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, rows in sig["rows"].items():
+        if not rows:
+            lines.append(f"| {name} | 0 | | | | | | | | | |")
+            continue
+        e = np.array([r["err_m"] for r in rows])
+        s3 = np.array([r["sigma_m"] for r in rows])
+        dc = np.abs(np.array([r["dclr_m"] for r in rows]))
+        sc = np.maximum(np.array([r["sigma_clr_m"] for r in rows]), 1e-6)
+        z3, zc = e / s3, dc / sc
+        lines.append(
+            f"| {name} | {len(rows)} | {np.median(e):.2f} / {np.percentile(e, 90):.2f} | "
+            f"{np.median(s3):.2f} | {np.sqrt(np.mean(z3**2)):.2f} | {np.mean(z3 <= 3):.0%} | "
+            f"{np.median(dc):.2f} | {np.median(sc):.2f} | {np.sqrt(np.mean(zc**2)):.2f} | "
+            f"{np.mean(zc <= 3):.0%} | {np.median([r['sigma_px'] for r in rows]):.2f} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 # --- report -----------------------------------------------------------------------------------
@@ -986,6 +1117,7 @@ def report_real(fa: dict, args: argparse.Namespace) -> str:
             else ""
         )
         + (f" --fa-real-jpeg {args.fa_real_jpeg}" if args.fa_real_jpeg != JPEG_QUALITY else "")
+        + (f" --fa-real-h264-kbps {args.fa_real_h264_kbps}" if args.fa_real_h264_kbps else "")
         + (" --fa-real-true-pose" if args.fa_real_true_pose else "")
         + (" --fa-real-still" if args.fa_real_still else "")
         + "`"
@@ -1075,12 +1207,19 @@ def report_real(fa: dict, args: argparse.Namespace) -> str:
         "against the references as in the daemon's cycle, never given the true pose: "
         f"registration error median {pct(reg, 50):.2f} px, p99 {pct(reg, 99):.2f} px, max "
         f"{max(reg, default=math.nan):.2f} px;",
-        f"- codec artefacts: frames and references round-trip through JPEG at quality "
-        f"{JPEG_QUALITY} (`cv2.imencode`/`imdecode`): 8x8 DCT blocking and ringing on every "
-        "frame, coarser than the simulated RTSP stream (quality 85). This OpenCV build has no "
-        "H.264 encoder (only `h264_v4l2m2m`, without a device; mp4v is MPEG-4 Part 2, not "
-        "the dome's codec), so H.264's own artefacts (deblocked 4x4/8x8 blocks, P-frame "
-        "smearing of motion) are not modelled;",
+        (
+            f"- codec artefacts: frames and references through H.264 (libx264 via the system "
+            f"ffmpeg, veryfast, main profile, {args.fa_real_h264_kbps} kbit/s constant, "
+            f"1080p25, no B-frames): each picture is the last of {H264_CLIP} frames (an "
+            f"I-frame, then P-frames) of the still scene with fresh noise of "
+            f"{H264_EXTRA_NOISE:.0f} grey level each, as a grab takes a frame mid-GOP (the "
+            "noise partly frozen from earlier frames, coded in 4-16 px blocks, deblocked);"
+            if args.fa_real_h264_kbps
+            else f"- codec artefacts: frames and references round-trip through JPEG at quality "
+            f"{args.fa_real_jpeg} (`cv2.imencode`/`imdecode`): 8x8 DCT blocking and ringing "
+            "on every frame, coarser than the simulated RTSP stream (quality 85); "
+            "`--fa-real-h264-kbps` puts them through H.264 instead;"
+        ),
         "- sensor noise: 2 grey levels per channel, fresh per frame.",
     ]
     if fa["events"]:
@@ -1104,7 +1243,8 @@ def report_real(fa: dict, args: argparse.Namespace) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--parts", default="abcdr", help="a speed, b recall, c simple false "
-                    "alarms, d near tops (a-d together), r realistic false alarms")  # fmt: skip
+                    "alarms, d near tops (a-d together), r realistic false alarms, "
+                    "s sigma on far lattices")  # fmt: skip
     ap.add_argument("--fa-seconds", type=float, default=180.0)
     ap.add_argument("--fa-real-cycles", type=int, default=300)
     ap.add_argument("--fa-real-seconds", type=float, default=math.inf)
@@ -1112,6 +1252,8 @@ def main() -> None:
     ap.add_argument("--fa-real-jpeg", type=int, default=JPEG_QUALITY, help="0: no codec")
     ap.add_argument("--fa-real-true-pose", action="store_true", help="skip registration")
     ap.add_argument("--fa-real-still", action="store_true", help="plants at rest")
+    ap.add_argument("--fa-real-h264-kbps", type=int, default=0,
+                    help=f"H.264 at this rate instead of JPEG (a dome's default: {H264_KBPS})")  # fmt: skip
     ap.add_argument("--reps", type=int, default=9)
     ap.add_argument("--placements", type=int, default=20)
     ap.add_argument("--out", type=Path, default=None)
@@ -1135,12 +1277,15 @@ def main() -> None:
             args.fa_real_jpeg,
             args.fa_real_true_pose,
             args.fa_real_still,
+            args.fa_real_h264_kbps,
         )
         if args.json is not None:  # first: the figures survive a failing report
             keep = {k: v for k, v in real.items() if k != "plants"}
             keep["plants"] = [dataclasses.asdict(p) for p in real["plants"]]
             args.json.write_text(json.dumps(keep, indent=1, default=str))
         text += ("\n" if text else "") + report_real(real, args)
+    if "s" in args.parts:
+        text += ("\n" if text else "") + report_sigma(bench_sigma(demo, args.placements))
     print(text)
     if args.out is not None:
         args.out.write_text(text)
