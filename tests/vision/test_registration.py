@@ -278,3 +278,28 @@ def test_rotation_homography_maps_pixels_like_the_cameras() -> None:
     H = rotation_homography(ref.K, _true_delta(ref, cur))
     p = np.column_stack([project(ref, X), np.ones(3)]) @ H.T
     assert np.allclose(p[:, :2] / p[:, 2:], project(cur, X), atol=1e-6)
+
+
+def test_a_gust_moving_half_the_corners_together_does_not_bend_it() -> None:
+    """Seen in the clear-corridor false-alarm benchmark (seed 9, 5 of 3000 cycles refused as
+    camera_moved): in a gust every crown moves with the wind, 1.1-1.4 px, inside RANSAC's
+    1.5 px; refitted with them the rotation split the difference and every corner sat
+    0.5-0.8 px off, past the residual limit. Synthetic: a textured view turned 0.02 deg, the
+    left half of it (the "crowns") shifted 1.2 px more."""
+    rng = np.random.default_rng(3)
+    h, w = 1080, 1920
+    ref = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 2.0)
+    ref = cv2.normalize(ref, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    K = np.array([[5000.0, 0.0, w / 2], [0.0, 5000.0, h / 2], [0.0, 0.0, 1.0]])
+    R_true, _ = cv2.Rodrigues(np.radians([0.0, 0.02, 0.0]))
+    H = rotation_homography(K, R_true)
+    turned = cv2.warpPerspective(ref, H, (w, h), flags=cv2.INTER_CUBIC)
+    shift = np.float32([[1, 0, 1.2], [0, 1, 0.3]])
+    gust = cv2.warpAffine(turned, shift, (w, h), flags=cv2.INTER_CUBIC)
+    cur = turned.copy()
+    cur[:, : w // 2] = gust[:, : w // 2]
+    cur = np.clip(cur + rng.normal(0, 1.0, cur.shape), 0, 255).astype(np.uint8)
+    reg = estimate_rotation(ref, cur, K)
+    assert reg.ok, reg.reason
+    assert angle_between_rotations_deg(reg.R_delta, R_true) < TOLERANCE_DEG
+    assert reg.residual_px < 0.2

@@ -38,9 +38,11 @@ class RegistrationParams:
     max_sigma_deg: float = 0.002  # 1-sigma of the worst-determined rotation component
     min_inliers: int = 40
     min_inlier_fraction: float = 0.3  # of the tracked corners
+    score_px: float = 0.5  # RANSAC scores a hypothesis by its errors truncated here (MSAC)
     inlier_px: float = 1.5  # RANSAC inlier threshold, pixels; the refinement's at most this ...
     min_inlier_px: float = 0.25  # ... and at least this (3 sigma of the inliers' scatter between)
     refine_rounds: int = 5
+    scatter_quantile: float = 0.25  # of the inliers' distances, for their scatter (see above)
     max_corners: int = 1500
     min_corner_eig: float = 2e-3  # cv2.cornerMinEigenVal (block 7) a corner needs; sky is ~1e-4
     min_distance_px: int = 12  # between selected corners
@@ -49,6 +51,10 @@ class RegistrationParams:
     pyramid_levels: int = 3
     ransac_hypotheses: int = 300
     seed: int = 0  # RANSAC sampling, so results are reproducible
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.scatter_quantile < 1.0:
+            raise ValueError(f"scatter_quantile must be in (0, 1), got {self.scatter_quantile}")
 
 
 @dataclass(frozen=True)
@@ -288,6 +294,23 @@ def _refine(
     return R, JtJ
 
 
+def _tight_px(err_px: Array, inl: NDArray[np.bool_], p: RegistrationParams) -> float:
+    """The refinement's inlier threshold: 3 sigma of the static corners' scatter, within
+    [min_inlier_px, inlier_px].
+
+    Corners on swaying crowns move a fraction of RANSAC's threshold, and kept, they make a
+    sound rotation look bad (and, refitted, bend it). In a gust the crowns all move with the
+    wind, and where they hold most of the corners their motion would set the median; a lower
+    quantile q of the distances (a 2-D Gaussian's is sigma * sqrt(-2 ln(1 - q))) stays the
+    static ground's and hills' while they hold more than that share.
+    """
+    if not inl.any():
+        return p.min_inlier_px
+    q = p.scatter_quantile
+    sigma_axis_px = float(np.quantile(err_px[inl], q)) / math.sqrt(-2.0 * math.log1p(-q))
+    return min(p.inlier_px, max(p.min_inlier_px, 3.0 * sigma_axis_px))
+
+
 def estimate_rotation(
     reference: NDArray[np.generic],
     current: NDArray[np.generic],
@@ -340,21 +363,21 @@ def estimate_rotation(
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     hyps = _kabsch(b_ref[pairs], b_cur[pairs])
     err = np.linalg.norm(_predict(K, hyps, b_ref) - ideal_cur, axis=-1)  # (hyps, n)
-    counts = (err < p.inlier_px).sum(axis=1)
-    R = hyps[int(np.argmax(counts))]
-    inl = err[int(np.argmax(counts))] < p.inlier_px
+    # MSAC: the truncated squared error at score_px picks the hypothesis. A count within
+    # inlier_px preferred a compromise between the static ground and crowns all moving with
+    # a gust (every corner 0.5-0.8 px off) to the ground's own rotation (the crowns 1 px off).
+    cost = np.minimum(err, p.score_px) ** 2
+    best = int(np.argmin(cost.sum(axis=1)))
+    R = hyps[best]
+    inl = err[best] < p.inlier_px
+    inl = err[best] < _tight_px(err[best], inl, p)  # before the first refit, not after it
     JtJ = np.eye(3)
     for _ in range(p.refine_rounds):
         if inl.sum() < 3:
             break
         R, JtJ = _refine(K, R, b_ref[inl], ideal_cur[inl])
         err_px = np.linalg.norm(_predict(K, R, b_ref) - ideal_cur, axis=1)
-        # Tighten to 3 sigma of the inliers' own scatter (the median of a 2-D Gaussian's
-        # distance is 1.18 sigma per axis): corners on swaying crowns move a fraction of
-        # the fixed RANSAC threshold, and kept, they would make a sound rotation look bad.
-        sigma_axis_px = float(np.median(err_px[inl])) / 1.1774
-        threshold = min(p.inlier_px, max(p.min_inlier_px, 3.0 * sigma_axis_px))
-        inl = err_px < threshold
+        inl = err_px < _tight_px(err_px, inl, p)
     n_in = int(inl.sum())
     res = np.linalg.norm(_predict(K, R, b_ref[inl]) - ideal_cur[inl], axis=1)
     residual = float(np.sqrt(np.mean(res**2))) if n_in else math.nan
