@@ -1104,11 +1104,13 @@ def test_intrusions_alarm_and_nothing_else_does(soak: SoakResult) -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="known defect (issue 6, open): one changed region of the crane (its mast) can open "
-    "a second alarm a cycle or two after the first, in the next ground cell: the baseline "
-    "detector offers other points of the region each cycle, and none comes within the snap "
-    "gate of the alarm's stored worst point (seen in 1 of 17 intrusions of a 300-cycle run "
-    "and 1 of 70 in a 1000-cycle run)",
+    reason="known defect (issue 6, open): one changed region of the crane (its mast or a part "
+    "of its jib) can open a second alarm a few cycles after the first, 8-10 m along the jib: "
+    "the baseline detector offers other points of the crane each cycle, and none comes within "
+    "the snap gate of the alarm's stored worst point. Seen in 1 of 17 intrusions of a "
+    "300-cycle run and 1 of 70 in a 1000-cycle run while the renderer painted a crane's "
+    "members in list order; 7-8 of 20 in the 300-cycle run since it paints them far to near "
+    "(e237a89). Snapping to every point an alarm's cycles measured did not help (8 of 20)",
 )
 def test_one_intrusion_opens_its_alarms_once(soak: SoakResult) -> None:
     assert check_incidents(soak) == []
