@@ -303,3 +303,11 @@ def test_a_gust_moving_half_the_corners_together_does_not_bend_it() -> None:
     assert reg.ok, reg.reason
     assert angle_between_rotations_deg(reg.R_delta, R_true) < TOLERANCE_DEG
     assert reg.residual_px < 0.2
+
+
+@pytest.mark.parametrize(
+    "bad", [{"scatter_quantile": 0.0}, {"scatter_quantile": 1.0}, {"score_px": 0.0}]
+)
+def test_bad_tuning_is_refused_by_name(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        RegistrationParams(**bad)

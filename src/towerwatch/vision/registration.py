@@ -55,6 +55,8 @@ class RegistrationParams:
     def __post_init__(self) -> None:
         if not 0.0 < self.scatter_quantile < 1.0:
             raise ValueError(f"scatter_quantile must be in (0, 1), got {self.scatter_quantile}")
+        if not self.score_px > 0.0:
+            raise ValueError(f"score_px must be > 0, got {self.score_px}")
 
 
 @dataclass(frozen=True)
