@@ -219,14 +219,14 @@ def test_crane_found_and_its_top_measured(
     )
     assert max(off) < ON_OBJECT_M
     assert abs(top[2] - crane.height_m) < TOP_TOLERANCE_M
-    # the standing object's own top is the mast's apex (a jib piece the dense match cut off
-    # floats beside it and may measure as high)
-    standing = [f"stereo:{o.index}" for o in detector.last_objects if not o.floating]
-    mast = np.array([m.obj.X_gcs for m in measured if m.candidate.group in standing])
-    apex = mast[int(np.argmax(mast[:, 2]))]
-    assert abs(apex[2] - crane.height_m) < TOP_TOLERANCE_M
-    assert np.hypot(apex[0] - CRANE_FOOT[0], apex[1] - CRANE_FOOT[1]) < 2.0
+    # the top over the mast is its apex (a jib piece the dense match cut off floats beside
+    # it and may measure as high)
+    mast = X[np.hypot(X[:, 0] - CRANE_FOOT[0], X[:, 1] - CRANE_FOOT[1]) < 2.0]
+    assert len(mast), "nothing was measured over the mast"
+    assert abs(mast[:, 2].max() - crane.height_m) < TOP_TOLERANCE_M
     assert {o.object_class for o in detector.last_objects} == {"crane"}
+    # one crane, one group: a held piece's candidates carry its holder's group
+    assert len({c.group for c in cands}) == 1, {c.group for c in cands}
     assert abs(got_min - true_min) < 0.5
 
 
@@ -321,9 +321,10 @@ def test_a_held_piece_takes_its_holders_class_and_an_unheld_one_is_dropped() -> 
     kept, dropped = _attach([mast, tree, jib, box], attach_m=12.0, above_m=1.5)
     assert [o.index for o in kept] == [0, 1, 2] and [o.index for o in dropped] == [3]
     assert kept[2].object_class == "crane" and jib.object_class == "tree"
+    assert [o.held_by for o in kept] == [None, None, 0]
     # held at any height, the tree holds the box, and the box becomes a tree's
     kept, dropped = _attach([mast, tree, jib, box], attach_m=12.0, above_m=math.inf)
-    assert dropped == [] and kept[3].object_class == "tree"
+    assert dropped == [] and kept[3].object_class == "tree" and kept[3].held_by == 1
 
 
 def _objects_near(det: StereoDetector, ob: Obstacle, within_m: float) -> bool:

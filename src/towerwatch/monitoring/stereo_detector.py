@@ -35,7 +35,8 @@ Per cycle (see `vision.dense`, `vision.ground`, `vision.objects` for each step):
    every check) more often than at its dense depth, its dense depth is a mismatch (a
    repetitive lattice seen at the wrong period): all its points go out unrefined.
 
-Candidates: `source="stereo"`, `group="stereo:<k>"` (k: object rank, least clearance first),
+Candidates: `source="stereo"`, `group="stereo:<k>"` (k: object rank, least clearance first;
+a held piece's candidates carry its holder's k, so the rules give the whole object one alarm),
 `object_class` the rough shape guess of `vision.objects.guess_class` ("crane", "tree",
 "other"), `score` the ZNCC of the refinement (None when not refined).
 
@@ -380,9 +381,11 @@ class StereoDetector:
                 len(floating),
                 ", ".join(f"{o.range_m:.0f} m, {o.clearance.distance_m:.1f} m" for o in floating),
             )
+        near_line = [o for o in kept if o.clearance.distance_m <= p.max_clearance_m]
+        renumbered = {o.index: k for k, o in enumerate(near_line)}
         objects = [
-            replace(o, index=k)
-            for k, o in enumerate(o for o in kept if o.clearance.distance_m <= p.max_clearance_m)
+            replace(o, index=k, held_by=None if o.held_by is None else renumbered.get(o.held_by))
+            for k, o in enumerate(near_line)
         ]
         self.last_objects = tuple(objects)
         timings["objects"] = time.perf_counter() - t
@@ -538,7 +541,9 @@ class StereoDetector:
     ) -> Candidate:
         """The first of a point and its alternates that refines (`_refine`), else the point."""
         p = self.params
-        group = f"stereo:{k}"
+        # a held piece is its holder's: one object, so one alarm (a crane's jib cut off its
+        # mast by a gap in the dense match must not open a second alarm along the jib)
+        group = f"stereo:{obj.held_by if obj.held_by is not None else k}"
         if p.refine:
             if is_top:
                 inward = np.array([0.0, 1.0])
@@ -574,8 +579,9 @@ def _attach(
 ) -> tuple[list[DetectedObject], list[DetectedObject]]:
     """(kept, dropped): a floating object is dropped unless a standing object holds it up,
     one within attach_m (GCS, m) whose top is no more than above_m below the floating
-    object's lowest point. A held object is part of what holds it and takes its class (the
-    nearest holder's): a jib piece cut off its mast is the crane's, whatever its own shape.
+    object's lowest point. A held object is part of what holds it: it takes the nearest
+    holder's class and index (`held_by`): a jib piece cut off its mast is the crane's,
+    whatever its own shape.
 
     A piece of a jib the conductors' band (or a gap in the dense match) cut off floats too,
     but beside its mast's top; a load hangs below its jib. A lattice matched a period off
@@ -599,7 +605,7 @@ def _attach(
         near = [gs for gs in gaps if gs[0] <= attach_m]
         if near:
             holder = min(near, key=lambda gs: gs[0])[1]
-            kept.append(replace(o, object_class=holder.object_class))
+            kept.append(replace(o, object_class=holder.object_class, held_by=holder.index))
         else:
             dropped.append(o)
     return kept, dropped

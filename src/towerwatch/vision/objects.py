@@ -142,6 +142,8 @@ class DetectedObject:
     sample_gcs: Array  # up to 256 of its GCS points (m), for distances between objects
     top_in_view: bool  # False: the object reaches the top edge of the image; its top is
     # the highest point seen, the object may be taller
+    held_by: int | None = None  # floating: the index of the standing object holding it up
+    # (set by the detector, which then counts both as one object)
 
 
 def base_xy(rect: Rectification) -> Array:
