@@ -17,7 +17,7 @@ from towerwatch.devices.base import PTZPosition
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.triangulation import triangulate
-from towerwatch.monitoring.baseline import BaselineDetector, BaselineParams
+from towerwatch.monitoring.baseline import BaselineDetector, BaselineParams, object_groups
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
@@ -185,6 +185,9 @@ def test_crane_is_found_and_its_top_measured(
         f"{max(off_m):.2f} m, median {np.median(off_m):.2f} m"
     )
     assert max(off_m) < ON_CRANE_TOLERANCE_M, X  # every candidate lies on the crane
+    # its hook block is a changed region of its own (the rope is too thin to change): one
+    # object all the same, so one group (one alarm)
+    assert len({c.group for c in cands}) == 1, {c.group for c in cands}
     assert abs(top[2] - crane.height_m) < TOP_TOLERANCE_M
     assert np.hypot(top[0] - CRANE_FOOT[0], top[1] - CRANE_FOOT[1]) < ON_CRANE_TOLERANCE_M
 
@@ -223,3 +226,17 @@ def test_one_point_per_region_gives_only_top_points(
     assert 1 <= len(cands) <= BaselineParams().max_regions
     X = _reconstruct(inp, cands)
     assert abs(float(X[:, 2].max()) - _crane(demo).height_m) < TOP_TOLERANCE_M
+
+
+def test_regions_of_one_object_share_a_group_and_one_in_front_does_not() -> None:
+    """A jib and its hook block (near boxes, one range) are one object; a tree 40 m in front
+    of the crane, overlapping it in the image, is another; a chain of near regions is one."""
+    jib, hook, tree = (300, 30, 850, 500), (675, 295, 691, 312), (600, 250, 700, 560)
+    assert object_groups([jib, hook, tree], [250.0, 256.0, 210.0], 20, 0.06) == [0, 0, 2]
+    assert object_groups([hook, jib], [256.0, 250.0], 20, 0.06) == [0, 0]
+    far_box = (900, 30, 950, 80)  # 50 px right of the jib's box
+    assert object_groups([jib, far_box], [250.0, 250.0], 20, 0.06) == [0, 1]
+    chain = [(0, 0, 10, 10), (25, 0, 35, 10), (50, 0, 60, 10)]
+    assert object_groups(chain, [100.0, 100.0, 100.0], 20, 0.06) == [0, 0, 0]
+    with pytest.raises(ValueError, match="merge_range_fraction"):
+        BaselineParams(merge_range_fraction=1.0)

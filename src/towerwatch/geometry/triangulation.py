@@ -76,6 +76,15 @@ def _linear_point(cams: tuple[Camera, Camera], uvs: tuple[Array, Array]) -> Arra
     return np.asarray(Xh[:3] / Xh[3], dtype=np.float64)
 
 
+def linear_point(
+    cal: StereoCalibration, uv_left: tuple[float, float], uv_right: tuple[float, float]
+) -> Array:
+    """The linear (DLT) point of one pixel pair, unrefined, in the calibration's frame (m):
+    cheap enough for a detector's rough depth; TriangulationError for parallel rays."""
+    uvs = (np.asarray(uv_left, dtype=np.float64), np.asarray(uv_right, dtype=np.float64))
+    return _linear_point((cal.left, cal.right), uvs)
+
+
 PointsFromParams = Callable[[Array], Array]
 
 

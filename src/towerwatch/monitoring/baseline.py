@@ -13,18 +13,26 @@ The simple detector of the surveillance cycle (the dense-stereo one comes later)
 
 A region with no reliable match yields nothing: no guesses. Candidates carry the right point,
 so the cycle triangulates them directly.
+
+4. regions of one object share a group (one alarm): a crane falls apart into several changed
+   regions (its hook block hangs on a rope too thin to change, a conductor's band or a gap
+   cuts its jib). Two regions are one object when their left boxes come within
+   `merge_gap_px` of each other and the median ground ranges of their matched points agree
+   within `merge_range_fraction`: one in front of the other is two objects.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from towerwatch.geometry.errors import TriangulationError
+from towerwatch.geometry.triangulation import linear_point
 from towerwatch.monitoring.detector import Candidate, DetectionInput
 from towerwatch.vision.change import ChangedRegion, ChangeParams, changed_regions
 from towerwatch.vision.epipolar import MatchParams, match_along_epipolar
@@ -46,6 +54,8 @@ class BaselineParams:
     depth_margin: float = 1.25  # search depths (near / margin, far * margin) of the corridor
     min_depth_m: float = 1.0  # never search closer than this
     right_dilate_px: int = 15  # a match must land within this (px) of a right changed region
+    merge_gap_px: int = 20  # regions whose boxes come this near ...
+    merge_range_fraction: float = 0.06  # ... at median ranges this close are one object
     change: ChangeParams = field(default_factory=ChangeParams)
     match: MatchParams = field(default_factory=MatchParams)
 
@@ -56,6 +66,11 @@ class BaselineParams:
             raise ValueError(f"upper_fraction must be in (0, 1], got {self.upper_fraction}")
         if self.depth_margin < 1.0 or self.min_depth_m <= 0 or self.right_dilate_px < 0:
             raise ValueError("depth_margin must be >= 1, min_depth_m > 0, right_dilate_px >= 0")
+        if not (self.merge_gap_px >= 0 and 0.0 <= self.merge_range_fraction < 1.0):
+            raise ValueError(
+                "merge_gap_px must be >= 0 and merge_range_fraction in [0, 1), got "
+                f"{self.merge_gap_px} and {self.merge_range_fraction}"
+            )
 
 
 def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -90,6 +105,47 @@ def _side_extremes(region: ChangedRegion, upper_fraction: float) -> list[tuple[f
     for k in (int(np.argmin(us)), int(np.argmax(us))):
         out.append((float(us[k] + u0), float(vs[k] + v0)))
     return out
+
+
+def _boxes_near(a: tuple[int, int, int, int], b: tuple[int, int, int, int], gap_px: int) -> bool:
+    """Whether two (u0, v0, u1, v1) boxes overlap once each is widened by gap_px."""
+    return (
+        a[0] - gap_px < b[2] + gap_px
+        and b[0] - gap_px < a[2] + gap_px
+        and a[1] - gap_px < b[3] + gap_px
+        and b[1] - gap_px < a[3] + gap_px
+    )
+
+
+def object_groups(
+    boxes: list[tuple[int, int, int, int]],
+    ranges_m: list[float],
+    gap_px: int,
+    range_fraction: float,
+) -> list[int]:
+    """For each region, the first region of its object (transitively: near boxes, close
+    median ranges).
+
+    >>> object_groups([(0, 0, 10, 10), (15, 0, 20, 5), (100, 0, 110, 5)], [100, 103, 100], 10, 0.05)
+    [0, 0, 2]
+    >>> object_groups([(0, 0, 10, 10), (5, 5, 20, 20)], [100.0, 150.0], 10, 0.05)
+    [0, 1]
+    """
+    root = list(range(len(boxes)))
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):
+            close = abs(ranges_m[i] - ranges_m[j]) <= range_fraction * min(ranges_m[i], ranges_m[j])
+            if close and _boxes_near(boxes[i], boxes[j], gap_px):
+                ri, rj = find(i), find(j)
+                root[max(ri, rj)] = min(ri, rj)
+    return [find(i) for i in range(len(boxes))]
 
 
 class BaselineDetector:
@@ -174,8 +230,9 @@ class BaselineDetector:
         left_gray, right_gray = _gray(inp.pair.left.image), _gray(inp.pair.right.image)
         depths = self.depth_range_m(inp)
         cal = inp.calibration
-        out: list[Candidate] = []
+        found: dict[int, list[tuple[Candidate, float]]] = {}  # region: (candidate, range m)
         refused: dict[str, int] = {}
+        base = 0.5 * (cal.left.center_gcs[:2] + cal.right.center_gcs[:2])
         for k, region in enumerate(left_regions[: p.max_regions]):
             for uv in self._points(left_gray, region):
                 m = match_along_epipolar(
@@ -188,24 +245,47 @@ class BaselineDetector:
                 if not _near_change(right_changed, m.uv_right, p.right_dilate_px):
                     refused["outside right change"] = refused.get("outside right change", 0) + 1
                     continue
-                out.append(
-                    Candidate(
-                        uv_left=uv,
-                        uv_right=m.uv_right,
-                        object_class="other",
-                        source="baseline",
-                        score=m.score,
-                        sigma_px=m.sigma_px,
-                        group=f"baseline:{k}",  # one changed region, one object
-                    )
+                try:
+                    X = linear_point(cal, uv, m.uv_right)
+                except TriangulationError:
+                    refused["parallel rays"] = refused.get("parallel rays", 0) + 1
+                    continue
+                cand = Candidate(
+                    uv_left=uv,
+                    uv_right=m.uv_right,
+                    object_class="other",
+                    source="baseline",
+                    score=m.score,
+                    sigma_px=m.sigma_px,
                 )
+                found.setdefault(k, []).append((cand, float(np.hypot(*(X[:2] - base)))))
+        out = self._grouped(left_regions, found)
         logger.info(
-            "view %s: baseline: %d regions left, %d right, %d candidates in %.2f s; refused %s",
+            "view %s: baseline: %d regions left, %d right, %d candidates in %.2f s "
+            "(%d objects); refused %s",
             inp.view,
             len(left_regions),
             len(right_regions),
             len(out),
             time.perf_counter() - t0,
+            len({c.group for c in out}),
             refused or "none",
         )
         return out
+
+    def _grouped(
+        self, regions: list[ChangedRegion], found: dict[int, list[tuple[Candidate, float]]]
+    ) -> list[Candidate]:
+        """The candidates, each with the group of its object (`object_groups`)."""
+        ks = sorted(found)
+        roots = object_groups(
+            [regions[k].bbox_px for k in ks],
+            [float(np.median([r for _, r in found[k]])) for k in ks],
+            self.params.merge_gap_px,
+            self.params.merge_range_fraction,
+        )
+        return [
+            replace(cand, group=f"baseline:{ks[root]}")
+            for k, root in zip(ks, roots, strict=True)
+            for cand, _ in found[k]
+        ]
