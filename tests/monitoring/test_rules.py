@@ -16,6 +16,7 @@ from towerwatch.geometry.conductor import Catenary, Clearance, clearance_to
 from towerwatch.monitoring.rules import (
     Decision,
     DeviceFault,
+    Footprint,
     MeasuredObject,
     Refusal,
     RuleParams,
@@ -351,6 +352,76 @@ def test_a_far_point_scattering_in_depth_keeps_its_open_alarm(t220: ThresholdsCo
     assert assign_fingerprint("span1", -3.325, 279.516, known, cov_xy_m2=[[1.0]]) != (
         "span1:clearance:-2:140"
     )
+
+
+def test_an_alarm_keeps_its_object_where_it_measured_it_before(t220: ThresholdsConfig) -> None:
+    # Measured by the soak (seed 2026): a crane's hook block opened an alarm (notice); the
+    # next cycle its jib tip, 11 m away, was measured too and the alarm moved there
+    # (critical); the cycle after, only the hook measured, 22 sigma_x off the stored tip.
+    cov_hook = np.diag([0.364, 7.268, 0.2]) ** 2
+    cov_tip = np.diag([0.120, 6.797, 0.1]) ** 2
+
+    def hook(y: float) -> MeasuredObject:
+        return replace(obj(clr(distance=10.25), (-12.786, y), cov=cov_hook, height=9.1), group="g")
+
+    tip = replace(obj(clr(distance=3.62), (-4.547, 263.301), cov=cov_tip, height=20.5), group="g")
+    first = evaluate_cycle("span1", [hook(255.969)], t220)
+    (fp,) = [d.fingerprint for d in first.alarming]
+    assert first.footprints == {fp: Footprint(((-12.786, 255.969),), ())}
+    known = {fp: (-12.786, 255.969)}
+    second = evaluate_cycle("span1", [hook(256.2), tip], t220, known=known, footprints={})
+    (worst,) = second.alarming
+    assert worst.fingerprint == fp and worst.severity == "critical"
+    footprint = {fp: first.footprints[fp].extended(second.footprints[fp], 64, 8)}
+    assert len(footprint[fp].points_xy) == 3  # both points of the group, one decision stored
+    assert first.footprints[fp].extended(second.footprints[fp], 2, 8).points_xy == (
+        (-12.786, 256.2),
+        (-4.547, 263.301),
+    )
+    known = {fp: (-4.547, 263.301)}  # the stored point moved to the tip
+    third = [hook(256.103)]
+    (alone,) = evaluate_cycle("span1", third, t220, known=known).alarming
+    assert alone.fingerprint != fp  # at the stored point only: a second alarm
+    (held,) = evaluate_cycle("span1", third, t220, known=known, footprints=footprint).alarming
+    assert held.fingerprint == fp
+    # a footprint only counts for an alarm that is open
+    (new,) = evaluate_cycle("span1", third, t220, known={}, footprints=footprint).alarming
+    assert new.fingerprint == alone.fingerprint
+    # refused points leave no footprint
+    vague = replace(tip, clearance=clr(distance=3.62, sd=1.36))
+    assert evaluate_cycle("span1", [vague], t220, known=known).footprints == {}
+
+
+def test_a_part_never_measured_before_takes_the_alarm_its_box_overlaps(
+    t220: ThresholdsConfig,
+) -> None:
+    # Measured by the soak: the alarm's cycles had measured only the crane's hook block; then
+    # only its jib tip measured, 8 m (70 sigma_x) from every point the alarm knew.
+    crane_box = (298.0, 31.0, 849.0, 496.0)
+    known = {"span1:clearance:-7:128": (-12.82, 260.28)}
+    footprint = {
+        "span1:clearance:-7:128": Footprint(
+            ((-12.59, 256.43), (-12.79, 256.08)), ((300.0, 33.0, 850.0, 497.0),)
+        )
+    }
+    cov_tip = np.diag([0.117, 6.623, 0.1]) ** 2
+
+    def tip(y: float, box: tuple[float, float, float, float] | None) -> MeasuredObject:
+        at = obj(clr(distance=3.68), (-4.51, y), cov=cov_tip, height=20.5)
+        return replace(at, group="baseline:0", region_left=box)
+
+    def fingerprint(o: MeasuredObject) -> str:
+        (d,) = evaluate_cycle("span1", [o], t220, known=known, footprints=footprint).alarming
+        return d.fingerprint
+
+    assert fingerprint(tip(260.48, crane_box)) == "span1:clearance:-7:128"
+    # without its box, or with a box elsewhere in the image: another object
+    assert fingerprint(tip(260.48, None)) != "span1:clearance:-7:128"
+    assert fingerprint(tip(260.48, (1200.0, 31.0, 1400.0, 496.0))) != "span1:clearance:-7:128"
+    # in the same box but 40 m behind the crane: another object
+    assert fingerprint(tip(300.0, crane_box)) != "span1:clearance:-7:128"
+    with pytest.raises(ValueError, match="region_overlap"):
+        RuleParams(region_overlap=0.0)
 
 
 # ---------------------------------------------------------------- storage mapping

@@ -278,14 +278,24 @@ class BaselineDetector:
     ) -> list[Candidate]:
         """The candidates, each with the group of its object (`object_groups`)."""
         ks = sorted(found)
+        boxes = [regions[k].bbox_px for k in ks]
         roots = object_groups(
-            [regions[k].bbox_px for k in ks],
+            boxes,
             [float(np.median([r for _, r in found[k]])) for k in ks],
             self.params.merge_gap_px,
             self.params.merge_range_fraction,
         )
+        union: dict[int, tuple[float, float, float, float]] = {}
+        for box, root in zip(boxes, roots, strict=True):
+            a = union.get(root, tuple(float(v) for v in box))
+            union[root] = (
+                min(a[0], box[0]),
+                min(a[1], box[1]),
+                max(a[2], box[2]),
+                max(a[3], box[3]),
+            )
         return [
-            replace(cand, group=f"baseline:{ks[root]}")
+            replace(cand, group=f"baseline:{ks[root]}", region_left=union[root])
             for k, root in zip(ks, roots, strict=True)
             for cand, _ in found[k]
         ]

@@ -46,6 +46,7 @@ class Candidate:
     score: float | None = None
     sigma_px: float | None = None  # 1-sigma of the pixel pair, when the source estimated it
     group: str | None = None  # candidates of one object share it (and then one alarm)
+    region_left: tuple[float, float, float, float] | None = None  # the object's left box
 
     def __post_init__(self) -> None:
         if (self.uv_left is None) == (self.box_left is None):
@@ -59,6 +60,13 @@ class Candidate:
                 raise ValueError(f"box_left must have u0 < u1 and v0 < v1, got {self.box_left}")
         if self.uv_right is not None:
             _finite(self.uv_right, "uv_right")
+        if self.region_left is not None:
+            _finite(self.region_left, "region_left")
+            u0, v0, u1, v1 = self.region_left
+            if not (u0 <= u1 and v0 <= v1):
+                raise ValueError(
+                    f"region_left must have u0 <= u1 and v0 <= v1, got {self.region_left}"
+                )
         if self.sigma_px is not None and not (math.isfinite(self.sigma_px) and self.sigma_px > 0):
             raise ValueError(f"sigma_px must be a positive number, got {self.sigma_px}")
 

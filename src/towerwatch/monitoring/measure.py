@@ -145,7 +145,13 @@ def measure_candidates(
             continue
         X_gcs = (float(X[0]), float(X[1]), float(X[2]))
         obj = MeasuredObject(
-            cand.object_class, X_gcs, cov, clearance, height_m=X_gcs[2], group=cand.group
+            cand.object_class,
+            X_gcs,
+            cov,
+            clearance,
+            height_m=X_gcs[2],
+            group=cand.group,
+            region_left=cand.region_left,
         )
         sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         measured.append(

@@ -34,6 +34,16 @@ second alarm while the first resolved under a standing crane. Points of one
 `group` (one object, as its detector saw it) all take the fingerprint of the group's first
 point.
 
+Footprints: an alarm stores one position (its latest worst point), but an object measures
+at different points from cycle to cycle (a crane's jib tip one cycle, only its hook block
+ten metres away the next). `evaluate_cycle(footprints=...)` takes, per open alarm, a
+`Footprint`: the ground points where earlier cycles measured its object and the object's
+left-image boxes (`CycleResult.footprints` gives this cycle's). A point near any of those
+points is near that alarm. A group none of whose points comes near an open alarm takes the
+alarm whose boxes its own box overlaps (by `region_overlap` of the smaller box) when one of
+its points lies within `snap_max_m` of that alarm's points: the same object seen at a part
+never measured before; one far in front of or behind it is another.
+
 A cycle with any device fault yields no clearance decisions and must not be counted as a clear
 cycle (`CycleResult.clearance_evaluated` is False).
 """
@@ -69,6 +79,24 @@ DEFAULT_DEVICE_SEVERITY: dict[str, Severity] = {
 }
 
 
+Box = tuple[float, float, float, float]  # u0, v0, u1, v1, left-image pixels
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Where earlier cycles saw an open alarm's object: ground points (x, y), metres, and
+    left-image boxes; the newest last."""
+
+    points_xy: tuple[tuple[float, float], ...] = ()
+    boxes_left: tuple[Box, ...] = ()
+
+    def extended(self, newer: Footprint, max_points: int, max_boxes: int) -> Footprint:
+        """This footprint and a newer one, keeping the newest max_points and max_boxes."""
+        points = (self.points_xy + newer.points_xy)[-max_points:] if max_points > 0 else ()
+        boxes = (self.boxes_left + newer.boxes_left)[-max_boxes:] if max_boxes > 0 else ()
+        return Footprint(points, boxes)
+
+
 @dataclass(frozen=True)
 class RuleParams:
     """Tunable constants of the clearance rules (metres, sigmas)."""
@@ -81,6 +109,7 @@ class RuleParams:
     snap_max_m: float = 20.0  # ... but never farther than this
     vertical_corridor_m: float = 3.0  # vertical limits apply within this horizontal offset
     below_ground_m: float = 1.0  # a top point lower than this below ground is refused
+    region_overlap: float = 0.3  # a group's box over this share of an alarm's box: its object
 
     def __post_init__(self) -> None:
         checks = {
@@ -92,6 +121,7 @@ class RuleParams:
             "snap_max_m": self.snap_max_m >= self.snap_radius_m,
             "vertical_corridor_m": self.vertical_corridor_m >= 0.0,
             "below_ground_m": self.below_ground_m >= 0.0,
+            "region_overlap": 0.0 < self.region_overlap <= 1.0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -109,6 +139,7 @@ class MeasuredObject:
     clearance: Clearance  # to the nearest conductor, with sigmas
     height_m: float  # height of the top point above ground
     group: str | None = None  # points of one object (e.g. one changed region) share a group
+    region_left: Box | None = None  # the object's left-image box (u0, v0, u1, v1), pixels
 
 
 @dataclass(frozen=True)
@@ -203,6 +234,7 @@ class CycleResult:
     refusals: tuple[Refusal, ...] = ()
     device: tuple[DeviceDecision, ...] = ()
     _held: frozenset[str] = field(default=frozenset(), repr=False)
+    _points: tuple[tuple[str, tuple[float, float], Box | None], ...] = field(default=(), repr=False)
 
     @property
     def alarming(self) -> tuple[Decision, ...]:
@@ -213,6 +245,20 @@ class CycleResult:
     def fingerprints_seen(self) -> frozenset[str]:
         """Fingerprints not to count as clear: alarming decisions and refused measurements."""
         return frozenset(d.fingerprint for d in self.alarming) | self._held
+
+    @property
+    def footprints(self) -> dict[str, Footprint]:
+        """Per alarming fingerprint, where this cycle saw its object: the ground (x, y) of
+        every trusted point (not the refused) under it, and their objects' boxes."""
+        alarming = {d.fingerprint for d in self.alarming}
+        points: dict[str, list[tuple[float, float]]] = {}
+        boxes: dict[str, list[Box]] = {}
+        for fingerprint, xy, box in self._points:
+            if fingerprint in alarming:
+                points.setdefault(fingerprint, []).append(xy)
+                if box is not None and box not in boxes.setdefault(fingerprint, []):
+                    boxes[fingerprint].append(box)
+        return {fp: Footprint(tuple(xys), tuple(boxes.get(fp, ()))) for fp, xys in points.items()}
 
     def observations(self, seen_at: datetime) -> list[ClearanceObservation]:
         """Storage DTOs of the alarming decisions."""
@@ -262,6 +308,55 @@ def _ground_sigmas(d_xy: np.ndarray, cov_xy: np.ndarray | None) -> float:
     return math.sqrt(m2) if math.isfinite(m2) and m2 >= 0.0 else math.inf
 
 
+Footprints = Mapping[str, Footprint]
+
+
+def _snap_points(
+    known: Mapping[str, tuple[float, float]] | None, footprints: Footprints | None
+) -> list[tuple[str, tuple[float, float]]]:
+    """(fingerprint, (x, y)) of every open alarm's position and its footprint's points."""
+    points = list((known or {}).items())
+    for fingerprint, footprint in (footprints or {}).items():
+        if fingerprint in (known or {}):
+            points.extend((fingerprint, (float(x), float(y))) for x, y in footprint.points_xy)
+    return points
+
+
+def _overlap(a: Box, b: Box) -> float:
+    """The intersection of two boxes over the smaller one's area (0-1)."""
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    smaller = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return float(w * h / max(smaller, 1.0))
+
+
+def _region_alarm(
+    members: Sequence[MeasuredObject],
+    known: Mapping[str, tuple[float, float]],
+    footprints: Footprints,
+    params: RuleParams,
+) -> str | None:
+    """The open alarm whose object a group is by its image box (see the module doc)."""
+    boxes = {o.region_left for o in members if o.region_left is not None}
+    xy = np.array([o.X_gcs[:2] for o in members], dtype=np.float64).reshape(-1, 2)
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    if not boxes or not len(xy):
+        return None
+    best: tuple[float, str] | None = None
+    for fingerprint, footprint in footprints.items():
+        if fingerprint not in known or not footprint.boxes_left:
+            continue
+        share = max(_overlap(a, b) for a in boxes for b in footprint.boxes_left)
+        theirs = np.array([known[fingerprint], *footprint.points_xy], dtype=np.float64)
+        gap_m = float(np.min(np.linalg.norm(xy[:, None, :] - theirs[None, :, :], axis=2)))
+        if share >= params.region_overlap and gap_m <= params.snap_max_m:
+            if best is None or (share, fingerprint) > best:
+                best = (share, fingerprint)
+    return best[1] if best is not None else None
+
+
 def assign_fingerprint(
     view: str,
     x_gcs: float,
@@ -269,11 +364,13 @@ def assign_fingerprint(
     known: Mapping[str, tuple[float, float]] | None = None,
     params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
     cov_xy_m2: ArrayLike | None = None,
+    footprints: Footprints | None = None,
 ) -> str:
     """Fingerprint of a ground position: the nearest known one it may be, else its cell.
 
-    A known position is one it may be when it lies within `snap_radius_m`, or within
-    `snap_sigmas` of the point's ground covariance `cov_xy_m2` (2x2) and `snap_max_m`.
+    A known position (an open alarm's, or a point of its footprint) is one it may be when it
+    lies within `snap_radius_m`, or within `snap_sigmas` of the point's ground covariance
+    `cov_xy_m2` (2x2) and `snap_max_m`.
 
     >>> assign_fingerprint("v", 4.1, 1.0)
     'v:clearance:2:0'
@@ -288,7 +385,7 @@ def assign_fingerprint(
         cov = np.asarray(cov_xy_m2, dtype=np.float64)
         cov = cov if cov.shape == (2, 2) and np.all(np.isfinite(cov)) else None
     best: tuple[float, float, str] | None = None  # (sigmas, metres, fingerprint)
-    for fingerprint, (x, y) in (known or {}).items():
+    for fingerprint, (x, y) in _snap_points(known, footprints):
         d_xy = np.array([x - x_gcs, y - y_gcs])
         d = math.hypot(*d_xy)
         sigmas = _ground_sigmas(d_xy, cov)
@@ -346,11 +443,16 @@ def decide_object(
     thresholds: ThresholdsConfig,
     known: Mapping[str, tuple[float, float]] | None = None,
     params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+    footprints: Footprints | None = None,
 ) -> Decision | Refusal:
     """The verdict on one measured object: a Decision, or a Refusal with its reason."""
     x, y, z = (float(v) for v in obj.X_gcs)
     finite_xy = math.isfinite(x) and math.isfinite(y)
-    fingerprint = assign_fingerprint(view, x, y, known, params, _cov_xy(obj)) if finite_xy else None
+    fingerprint = (
+        assign_fingerprint(view, x, y, known, params, _cov_xy(obj), footprints)
+        if finite_xy
+        else None
+    )
     refused = _refusal_reason(obj, params)
     if refused is not None:
         return Refusal(view, fingerprint, obj.object_class, refused[0], refused[1])
@@ -389,8 +491,11 @@ def _group_fingerprints(
     objects: Sequence[MeasuredObject],
     verdicts: list[Decision | Refusal],
     known: Mapping[str, tuple[float, float]],
+    footprints: Footprints | None = None,
+    params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
 ) -> list[Decision | Refusal]:
-    """One fingerprint per group: an open alarm a member snapped to, else its worst member's.
+    """One fingerprint per group: an open alarm a member snapped to, else the one its image
+    box overlaps (`_region_alarm`), else its worst member's.
 
     The alarm stores its worst point, so next cycle the worst member snaps back to it even
     when the group's other points (or their order) change. A refused member that snapped
@@ -405,6 +510,12 @@ def _group_fingerprints(
         decisions = [v for v in with_fp if isinstance(v, Decision)]
         snapped = [v for v in decisions if v.fingerprint in known]
         snapped_refusals = [v for v in with_fp if v.fingerprint in known]
+        if not snapped_refusals and footprints:
+            mine = [o for o in objects if o.group == group]
+            region = _region_alarm(mine, known, footprints, params)
+            if region is not None:
+                chosen[group] = region
+                continue
         if snapped or (decisions and not snapped_refusals):
             best = min(snapped or decisions, key=lambda d: d.conservative_clearance_m)
             chosen[group] = best.fingerprint
@@ -428,27 +539,34 @@ def evaluate_cycle(
     faults: Iterable[DeviceFault] = (),
     known: Mapping[str, tuple[float, float]] | None = None,
     params: RuleParams = RuleParams(),  # noqa: B008 - frozen, immutable default
+    footprints: Footprints | None = None,
 ) -> CycleResult:
     """All decisions of one cycle; with any device fault, device decisions only.
 
-    `known` maps the fingerprints of the view's open clearance alarms to their ground (x, y).
+    `known` maps the fingerprints of the view's open clearance alarms to their ground (x, y);
+    `footprints` adds, per open alarm, ground points its object was measured at before.
     Objects sharing a fingerprint in one cycle collapse into the worst decision.
     """
     fault_list = list(faults)
     if fault_list:
         return CycleResult(view, False, device=device_decisions(view, fault_list))
     known_now = dict(known or {})
-    verdicts = [decide_object(view, obj, thresholds, known_now, params) for obj in objects]
-    verdicts = _group_fingerprints(objects, verdicts, known_now)
+    verdicts = [
+        decide_object(view, obj, thresholds, known_now, params, footprints) for obj in objects
+    ]
+    verdicts = _group_fingerprints(objects, verdicts, known_now, footprints, params)
     by_fingerprint: dict[str, Decision] = {}
     refusals: list[Refusal] = []
+    points: list[tuple[str, tuple[float, float], Box | None]] = []
     placed = dict(known_now)  # grows with this cycle's points, so neighbours share a cell
     for obj, verdict in zip(objects, verdicts, strict=True):
+        x, y = float(obj.X_gcs[0]), float(obj.X_gcs[1])
         if obj.group is None and verdict.fingerprint is not None:
-            x, y = float(obj.X_gcs[0]), float(obj.X_gcs[1])
-            fingerprint = assign_fingerprint(view, x, y, placed, params, _cov_xy(obj))
+            fingerprint = assign_fingerprint(view, x, y, placed, params, _cov_xy(obj), footprints)
             verdict = replace(verdict, fingerprint=fingerprint)
             placed.setdefault(fingerprint, (x, y))
+        if isinstance(verdict, Decision):
+            points.append((verdict.fingerprint, (x, y), obj.region_left))
         if isinstance(verdict, Refusal):
             refusals.append(verdict)
             continue
@@ -461,6 +579,7 @@ def evaluate_cycle(
         decisions=tuple(by_fingerprint.values()),
         refusals=tuple(refusals),
         _held=held,
+        _points=tuple(points),
     )
 
 

@@ -568,9 +568,14 @@ class StereoDetector:
                     score=score,
                     sigma_px=sigma,
                     group=group,
+                    region_left=obj.box_left,
                 )
         return Candidate(
-            uv_left=first.uv_left, object_class=obj.object_class, source="stereo", group=group
+            uv_left=first.uv_left,
+            object_class=obj.object_class,
+            source="stereo",
+            group=group,
+            region_left=obj.box_left,
         )
 
 
