@@ -463,15 +463,24 @@ def test_with_the_database_locked_the_results_wait_on_disk_and_arrive_once_it_is
         lock.rollback()
         lock.close()
     try:
-        assert ctx.store.drain().remaining == 0
-        assert _count(rig, Cycle) == cycles_before + 1
+        # Back: the next cycle writes the queued report before its rules look for open alarms,
+        # so its point 1 m over (in the next 2 m cell) refreshes the queued cycle's alarm.
+        ctx.detectors = [_Projecting([T3_UPPER - np.array([1.0, 0.0, 0.0])])]
+        again = run_cycle(ctx, active)
+        assert not again.queued and ctx.store.stats().records == 0  # type: ignore[union-attr]
+        assert _count(rig, Cycle) == cycles_before + 2
         with factory() as s:
-            row = s.scalars(select(Cycle).order_by(Cycle.id.desc())).first()
-            assert row is not None and row.state == "done" and row.outcome == "alarm"
-            assert row.snapshot_path == out.snapshot_path and row.report_uid
+            first_row = s.scalars(
+                select(Cycle).where(Cycle.snapshot_path == out.snapshot_path)
+            ).one()
+            assert first_row.state == "done" and first_row.outcome == "alarm"
+            assert first_row.report_uid
+            second_row = s.get(Cycle, again.cycle_id)
+            assert second_row is not None and second_row.outcome == "alarm"
         (alarm,) = _alarms(rig, kind="clearance", active=True)
-        assert _count(rig, Alarm) == alarms_before + 1
-        assert _measurements(rig, row.id)[0].alarm_id == alarm.id
+        assert _count(rig, Alarm) == alarms_before + 1 and alarm.count == 2
+        assert _measurements(rig, first_row.id)[0].alarm_id == alarm.id
+        assert _measurements(rig, second_row.id)[0].alarm_id == alarm.id
     finally:
         engine.dispose()
     _clear_all(rig, active)

@@ -81,6 +81,7 @@ from towerwatch.monitoring.rules import (
     CycleResult,
     DeviceCode,
     DeviceFault,
+    Footprint,
     Refusal,
     RuleParams,
     evaluate_cycle,
@@ -116,6 +117,8 @@ STAGES: tuple[str, ...] = (
     *("measurement", "rules", "snapshot", "storage"),
 )
 _MAX_FAULT_TEXT = 2000
+FOOTPRINT_POINTS = 64  # per open alarm: about a dozen cycles of an object's points
+FOOTPRINT_BOXES = 8  # ... and its latest boxes in the left image
 # The next pair of a burst: frames newer than the previous pair's newer frame by this much.
 _NEXT_FRAME_S = 1e-3
 
@@ -311,6 +314,9 @@ class ViewContext:
     store: StoreAndForward | None = None
     # The view's open clearance alarms as last read; rules use it while the database is away.
     known_alarms: dict[str, tuple[float, float]] = field(default_factory=dict)
+    # Per open alarm, where the latest cycles saw its object (rules' footprints; in memory
+    # only: after a restart an alarm snaps at its stored point until it is seen again).
+    alarm_footprints: dict[str, Footprint] = field(default_factory=dict)
 
     @property
     def writer(self) -> StoreAndForward:
@@ -639,6 +645,10 @@ class _Run:
         """The alarm decisions (device decisions only when faulted)."""
         if not self.faults:
             self.known = self._open_alarms()
+        footprints = self.ctx.alarm_footprints
+        if not self.faults:  # self.known is fresh: forget the footprints of closed alarms
+            for gone in set(footprints) - set(self.known):
+                del footprints[gone]
         self.result = evaluate_cycle(
             self.name,
             [m.obj for m in self.measured],
@@ -646,10 +656,20 @@ class _Run:
             faults=self.faults,
             known=self.known,
             params=self.params.rules,
+            footprints=footprints,
         )
+        for fingerprint, seen in self.result.footprints.items():
+            before = footprints.get(fingerprint, Footprint())
+            footprints[fingerprint] = before.extended(seen, FOOTPRINT_POINTS, FOOTPRINT_BOXES)
 
     def _open_alarms(self) -> dict[str, tuple[float, float]]:
-        """The view's open clearance alarms; the last known ones while the database is away."""
+        """The view's open clearance alarms; the last known ones while the database is away.
+
+        Reports queued while it was away are written first: an alarm a queued cycle raised
+        is open, and this cycle must see it (else its object opens a second alarm)."""
+        store = self.ctx.store
+        if store is not None and store.spool is not None and len(store.spool):
+            store.drain()
         try:
             with self.ctx.session_factory() as session:
                 known = alarm_store.open_clearance_positions(session, self.name)
@@ -814,13 +834,13 @@ class _Run:
         )
         written = self.ctx.writer.write(report)
         self.timings["storage"] = time.perf_counter() - t0
+        # applied or queued, these alarms are open: the next cycles' rules must know them
+        self.ctx.known_alarms.update(
+            {a.observation.fingerprint: a.observation.position_gcs[:2] for a in report.alarms}
+        )
         if written.applied is None:
             return self.to_outcome(cycle_id, outcome, fault_text, queued=True)
         applied = written.applied
-        if result.alarming:
-            self.ctx.known_alarms.update(
-                {a.observation.fingerprint: a.observation.position_gcs[:2] for a in report.alarms}
-            )
         return self.to_outcome(
             applied.cycle_id,
             outcome,
