@@ -42,9 +42,18 @@ benchmarks/run_soak.py):
   FD_GROWTH_MAX (the adapters' keep-alive sockets and the SQLite pool come and go by one or
   two); threads within 2.
 
-A bug the soak found (a far crane jib's depth scatter opening a second alarm) is fixed in
-`monitoring.rules` and pinned with the numbers it measured by
-`tests/monitoring/test_rules.py::test_a_far_point_scattering_in_depth_keeps_its_open_alarm`.
+Bugs the soak found, each fixed and pinned with the numbers it measured:
+- a far crane jib's depth scatter opened a second alarm (`monitoring.rules` snaps within
+  the point's own sigmas):
+  `test_rules.py::test_a_far_point_scattering_in_depth_keeps_its_open_alarm`;
+- a crane measured at a different part each cycle (hook block, jib tip, mast) opened a
+  second alarm 1-4 cycles after the first: the baseline detector groups a crane's changed
+  regions (`test_baseline.py::test_regions_of_one_object_share_a_group_and_one_in_front_does_not`)
+  and the rules keep each open alarm's footprint
+  (`test_rules.py::test_an_alarm_keeps_its_object_where_it_measured_it_before`,
+  `test_rules.py::test_a_part_never_measured_before_takes_the_alarm_its_box_overlaps`);
+- a cycle after a locked database did not see the alarm the queued cycle had raised
+  (`test_cycle.py::test_with_the_database_locked_the_results_wait_on_disk_and_arrive_once_it_is_back`).
 
 TW_TEST_SOAK_CYCLES sets the number of cycles (default 300: 8-12 min on two shared cores),
 TW_TEST_SOAK_SEED the seed, TW_TEST_SOAK_DUMP a path for the plan and per-cycle log as JSON.
@@ -1102,16 +1111,6 @@ def test_intrusions_alarm_and_nothing_else_does(soak: SoakResult) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="known defect (issue 6, open): one changed region of the crane (its mast or a part "
-    "of its jib) can open a second alarm a few cycles after the first, 8-10 m along the jib: "
-    "the baseline detector offers other points of the crane each cycle, and none comes within "
-    "the snap gate of the alarm's stored worst point. Seen in 1 of 17 intrusions of a "
-    "300-cycle run and 1 of 70 in a 1000-cycle run while the renderer painted a crane's "
-    "members in list order; 7-8 of 20 in the 300-cycle run since it paints them far to near "
-    "(e237a89). Snapping to every point an alarm's cycles measured did not help (8 of 20)",
-)
 def test_one_intrusion_opens_its_alarms_once(soak: SoakResult) -> None:
     assert check_incidents(soak) == []
 
