@@ -15,6 +15,7 @@ from towerwatch.geometry.camera import Camera, project, rays_gcs
 from towerwatch.geometry.conductor import Catenary
 from towerwatch.sim.observe import pole_markers, true_cameras
 from towerwatch.sim.render import Renderer
+from towerwatch.sim.render_objects import CRANE_PIECE_M, _crane, _Poly, _Projector
 from towerwatch.sim.scene import Obstacle, Scene, load_scene
 
 Image = NDArray[np.uint8]
@@ -326,3 +327,22 @@ def test_demo_scene_is_a_span_seen_from_the_tower(demo: Scene) -> None:
     phases_x = [c.A_gcs[0] for c in demo.conductors]
     # base and jib tip lie outside the corridor (12 m beyond the outer phases)
     assert min(abs(crane.foot_gcs[0]), abs(tip[0])) > max(abs(x) for x in phases_x) + 12.0
+
+
+def test_a_crane_is_painted_far_to_near_in_short_pieces(demo: Scene) -> None:
+    """A front member hides the members behind it: painted in list order, a jib chord 3 m
+    behind a mast member was painted over it (and the matcher measured the chord)."""
+    cam = true_cameras(demo)[0]
+    crane = next(o for o in demo.obstacles if o.kind == "crane")
+    crane = dataclasses.replace(crane, foot_gcs=(-24.0, 250.0, 0.0))
+    sun = np.array([0.0, 0.6, 0.8])
+    prims = _crane(_Projector(cam), crane, np.array([90, 90, 200], np.float32), sun)
+    pieces = [p for p in prims if isinstance(p, _Poly) and math.isfinite(p.depth_m)]
+    assert len(pieces) > 200  # a lattice of many members, each cut in pieces
+    depths = np.array([p.depth_m for p in pieces])
+    # far first; overlaps with the neighbours shift a midpoint by up to a radius (0.08 m)
+    assert np.all(np.diff(depths) <= 0.1), np.diff(depths).max()
+    # no piece longer than CRANE_PIECE_M plus its two overlaps (pixels back to metres)
+    f = float(cam.K[0, 0])
+    axis_px = np.array([np.linalg.norm(p.uv[1] - p.uv[0]) for p in pieces])
+    assert float(np.max(axis_px * depths / f)) <= CRANE_PIECE_M + 0.25

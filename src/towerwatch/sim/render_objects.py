@@ -34,6 +34,7 @@ class _Poly:
     uv: Array
     colour: F32
     face_from_px: Array | None = None
+    depth_m: float = math.nan  # a segment's: its midpoint's distance from the camera
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,9 @@ class _Projector:
         n = float(np.hypot(*axis))
         perp = np.array([-axis[1], axis[0]]) / n if n > 1e-9 else np.array([1.0, 0.0])
         return _Poly(
-            np.array([pa + wa * perp, pb + wb * perp, pb - wb * perp, pa - wa * perp]), colour
+            np.array([pa + wa * perp, pb + wb * perp, pb - wb * perp, pa - wa * perp]),
+            colour,
+            depth_m=self.depth((A + B) / 2.0),
         )
 
     def polygon(self, X_gcs: Array, colour: F32, textured: bool = False) -> _Poly | None:
