@@ -223,16 +223,11 @@ def _ghosts(demo: Demo) -> list[dict[str, Any]]:
     return [a for a in items if not (_on_the_crane(a) or _on_a_scene_object(demo, a))]
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="defect seen once in CI (issue 5): a ghost object in front of the crane's jib (a "
-    "critical alarm 18 m up at 148 m, on the ray of the jib at 250 m). The two ways the "
-    "floating-object filter let such a ghost through are closed (sky below; held up by a "
-    "tree it floats above) and tested on a rendered stand-in in test_stereo_detector.py; "
-    "the demo case itself was not reproduced offline, so this stays non-strict until CI "
-    "runs show it gone",
-)
 def test_no_ghost_alarm_while_the_crane_stands(demo: Demo) -> None:
+    # Seen once in CI (a critical alarm 18 m up at 148 m, on the ray of the crane's jib at
+    # 250 m: the lattice matched a period off). The floating-object filter's two gaps are
+    # closed and tested on a rendered stand-in in test_stereo_detector.py; the xfail went
+    # after four clean-clone runs in a row passed.
     assert _ghosts(demo) == []
 
 
