@@ -459,16 +459,20 @@ def test_with_the_database_locked_the_results_wait_on_disk_and_arrive_once_it_is
         assert out.snapshot_path is not None and (rig.data_dir / out.snapshot_path).exists()
         assert ctx.store.stats().records == 1  # type: ignore[union-attr]
         assert ctx.store.drain().remaining == 1  # still locked: kept
+        # Still locked (WAL still serves reads): a cycle seeing the tree 1 m over, in the
+        # next 2 m cell, knows the queued cycle's alarm and refreshes it.
+        ctx.detectors = [_Projecting([T3_UPPER - np.array([1.0, 0.0, 0.0])])]
+        locked_again = run_cycle(ctx, active)
+        assert locked_again.queued and ctx.store.stats().records == 2  # type: ignore[union-attr]
     finally:
         lock.rollback()
         lock.close()
     try:
-        # Back: the next cycle writes the queued report before its rules look for open alarms,
-        # so its point 1 m over (in the next 2 m cell) refreshes the queued cycle's alarm.
-        ctx.detectors = [_Projecting([T3_UPPER - np.array([1.0, 0.0, 0.0])])]
+        # Back: the next cycle writes the queued reports before its rules look for open
+        # alarms, so its point (1 m over again) refreshes the same alarm.
         again = run_cycle(ctx, active)
         assert not again.queued and ctx.store.stats().records == 0  # type: ignore[union-attr]
-        assert _count(rig, Cycle) == cycles_before + 2
+        assert _count(rig, Cycle) == cycles_before + 3
         with factory() as s:
             first_row = s.scalars(
                 select(Cycle).where(Cycle.snapshot_path == out.snapshot_path)
@@ -478,7 +482,7 @@ def test_with_the_database_locked_the_results_wait_on_disk_and_arrive_once_it_is
             second_row = s.get(Cycle, again.cycle_id)
             assert second_row is not None and second_row.outcome == "alarm"
         (alarm,) = _alarms(rig, kind="clearance", active=True)
-        assert _count(rig, Alarm) == alarms_before + 1 and alarm.count == 2
+        assert _count(rig, Alarm) == alarms_before + 1 and alarm.count == 3
         assert _measurements(rig, first_row.id)[0].alarm_id == alarm.id
         assert _measurements(rig, second_row.id)[0].alarm_id == alarm.id
     finally:

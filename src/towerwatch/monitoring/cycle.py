@@ -317,6 +317,8 @@ class ViewContext:
     # Per open alarm, where the latest cycles saw its object (rules' footprints; in memory
     # only: after a restart an alarm snaps at its stored point until it is seen again).
     alarm_footprints: dict[str, Footprint] = field(default_factory=dict)
+    # Alarms raised by reports still queued on disk (the database does not have them yet).
+    queued_alarms: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def writer(self) -> StoreAndForward:
@@ -666,10 +668,13 @@ class _Run:
         """The view's open clearance alarms; the last known ones while the database is away.
 
         Reports queued while it was away are written first: an alarm a queued cycle raised
-        is open, and this cycle must see it (else its object opens a second alarm)."""
+        is open, and this cycle must see it (else its object opens a second alarm). While
+        some stay queued (a locked SQLite file still serves reads), their alarms are added."""
         store = self.ctx.store
         if store is not None and store.spool is not None and len(store.spool):
             store.drain()
+        if store is None or store.spool is None or not len(store.spool):
+            self.ctx.queued_alarms.clear()
         try:
             with self.ctx.session_factory() as session:
                 known = alarm_store.open_clearance_positions(session, self.name)
@@ -677,9 +682,9 @@ class _Run:
             if not (self.ctx.forwards and database_unavailable(exc)):
                 raise
             logger.warning("view %s: database away, rules use the last known alarms", self.name)
-            return dict(self.ctx.known_alarms)
-        self.ctx.known_alarms = dict(known)
-        return known
+            return {**self.ctx.known_alarms, **self.ctx.queued_alarms}
+        self.ctx.known_alarms = {**self.ctx.queued_alarms, **known}
+        return dict(self.ctx.known_alarms)
 
     def snapshot(self, result: CycleResult, cycle_id: int | None) -> None:
         """The Fig. 17 snapshot of the alarming decisions; a write failure is only logged."""
@@ -835,10 +840,10 @@ class _Run:
         written = self.ctx.writer.write(report)
         self.timings["storage"] = time.perf_counter() - t0
         # applied or queued, these alarms are open: the next cycles' rules must know them
-        self.ctx.known_alarms.update(
-            {a.observation.fingerprint: a.observation.position_gcs[:2] for a in report.alarms}
-        )
+        raised = {a.observation.fingerprint: a.observation.position_gcs[:2] for a in report.alarms}
+        self.ctx.known_alarms.update(raised)
         if written.applied is None:
+            self.ctx.queued_alarms.update(raised)
             return self.to_outcome(cycle_id, outcome, fault_text, queued=True)
         applied = written.applied
         return self.to_outcome(
