@@ -390,6 +390,11 @@ def test_an_alarm_keeps_its_object_where_it_measured_it_before(t220: ThresholdsC
     # refused points leave no footprint
     vague = replace(tip, clearance=clr(distance=3.62, sd=1.36))
     assert evaluate_cycle("span1", [vague], t220, known=known).footprints == {}
+    # and a refused point on the footprint holds nothing: a footprint never keeps an alarm
+    # from resolving (the demo's crane alarm stayed open after the crane had gone)
+    doubt = replace(hook(256.103), clearance=clr(distance=10.25, sd=1.36))
+    held_nothing = evaluate_cycle("span1", [doubt], t220, known=known, footprints=footprint)
+    assert held_nothing.refusals and fp not in held_nothing.fingerprints_seen
 
 
 def test_a_part_never_measured_before_takes_the_alarm_its_box_overlaps(

@@ -448,22 +448,23 @@ def decide_object(
     """The verdict on one measured object: a Decision, or a Refusal with its reason."""
     x, y, z = (float(v) for v in obj.X_gcs)
     finite_xy = math.isfinite(x) and math.isfinite(y)
-    fingerprint = (
-        assign_fingerprint(view, x, y, known, params, _cov_xy(obj), footprints)
-        if finite_xy
-        else None
-    )
+    fingerprint = assign_fingerprint(view, x, y, known, params, _cov_xy(obj)) if finite_xy else None
     refused = _refusal_reason(obj, params)
     if refused is not None:
         return Refusal(view, fingerprint, obj.object_class, refused[0], refused[1])
     assert fingerprint is not None  # finite positions pass _refusal_reason only
     c = obj.clearance
     k = params.k_sigma
+    severity = conservative_severity(thresholds, obj.object_class, c, params)
+    if severity is not None and footprints:
+        # footprints keep an alarming part on its object's alarm; they never hold an alarm
+        # (a refused or clear point near an old footprint must not keep it from resolving)
+        fingerprint = assign_fingerprint(view, x, y, known, params, _cov_xy(obj), footprints)
     return Decision(
         view=view,
         fingerprint=fingerprint,
         object_class=obj.object_class,
-        severity=conservative_severity(thresholds, obj.object_class, c, params),
+        severity=severity,
         clearance_m=c.distance_m,
         vertical_m=c.vertical_m,
         horizontal_m=c.horizontal_m,
@@ -510,7 +511,7 @@ def _group_fingerprints(
         decisions = [v for v in with_fp if isinstance(v, Decision)]
         snapped = [v for v in decisions if v.fingerprint in known]
         snapped_refusals = [v for v in with_fp if v.fingerprint in known]
-        if not snapped_refusals and footprints:
+        if not snapped_refusals and footprints and any(v.alarms for v in decisions):
             mine = [o for o in objects if o.group == group]
             region = _region_alarm(mine, known, footprints, params)
             if region is not None:
@@ -562,7 +563,10 @@ def evaluate_cycle(
     for obj, verdict in zip(objects, verdicts, strict=True):
         x, y = float(obj.X_gcs[0]), float(obj.X_gcs[1])
         if obj.group is None and verdict.fingerprint is not None:
-            fingerprint = assign_fingerprint(view, x, y, placed, params, _cov_xy(obj), footprints)
+            alarming = isinstance(verdict, Decision) and verdict.alarms
+            fingerprint = assign_fingerprint(
+                view, x, y, placed, params, _cov_xy(obj), footprints if alarming else None
+            )
             verdict = replace(verdict, fingerprint=fingerprint)
             placed.setdefault(fingerprint, (x, y))
         if isinstance(verdict, Decision):
