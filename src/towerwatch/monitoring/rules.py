@@ -38,8 +38,10 @@ Footprints: an alarm stores one position (its latest worst point), but an object
 at different points from cycle to cycle (a crane's jib tip one cycle, only its hook block
 ten metres away the next). `evaluate_cycle(footprints=...)` takes, per open alarm, a
 `Footprint`: the ground points where earlier cycles measured its object and the object's
-left-image boxes (`CycleResult.footprints` gives this cycle's). A point near any of those
-points is near that alarm. A group none of whose points comes near an open alarm takes the
+left-image boxes (`CycleResult.footprints` gives this cycle's). An alarming point near any
+of those points is near that alarm (only alarming ones: a footprint never holds an alarm, so
+a refused or clear point there cannot keep it from resolving). An alarming group none of
+whose points comes near an open alarm takes the
 alarm whose boxes its own box overlaps (by `region_overlap` of the smaller box) when one of
 its points lies within `snap_max_m` of that alarm's points: the same object seen at a part
 never measured before; one far in front of or behind it is another.
