@@ -11,6 +11,7 @@ from scipy.optimize import brentq
 from towerwatch.geometry.conductor import (
     Catenary,
     Clearance,
+    clearance_bounds,
     clearance_to,
     nearest_clearance,
 )
@@ -211,6 +212,101 @@ def test_clearance_bounds_property(s: float, offset: float, dz: float, sag: floa
     assert c.distance_m <= brute_distance(cat, X, 20_001) + 1e-9
 
 
+# --- bounds within k sigma ---------------------------------------------------------------------
+
+
+def ellipsoid_samples(X: np.ndarray, cov: np.ndarray, k: float, n: int, seed: int) -> np.ndarray:
+    """n points within k sigma of X, half of them on the k-sigma surface."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    d[n // 2 :] *= rng.uniform(0.0, 1.0, size=(n - n // 2, 1)) ** (1 / 3)
+    w, V = np.linalg.eigh(cov)
+    return X + k * (d * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+
+def sampled_minima(cat: Catenary, points: np.ndarray) -> np.ndarray:
+    """Smallest 3-D distance (dense curve: at most 4 cm long), vertical and horizontal."""
+    curve = cat.sample(4_001)
+    d = np.sqrt(np.min(np.sum((points[:, None, :] - curve[None, :, :]) ** 2, axis=2), axis=1))
+    s = np.clip(cat.s_from_gcs(points), 0.0, cat.span_m)
+    vertical = cat.z_at(s) - points[:, 2]
+    horizontal = np.abs((points[:, :2] - cat.A_gcs[:2]) @ cat.normal_gcs[:2])
+    return np.array([d.min(), vertical.min(), horizontal.min()])
+
+
+COMPONENTS = ("distance_m", "vertical_m", "horizontal_m")
+
+
+def test_clearance_bounds_hold_over_random_ellipsoids() -> None:
+    """Seeded points near three phases, covariances up to cigars of tens of metres: no point
+    within 3 sigma has a smaller clearance component than the bound, and the 3-D bound is
+    tight (the conductor's distance to the ellipsoid, solved, not guessed)."""
+    phases = [
+        Catenary.from_sag("A", [0, -6, 30], [300, -6, 30], 9.0),
+        Catenary.from_sag("B", [0, 0, 36], [300, 0, 36], 9.0),
+        Catenary.from_sag("C", [0, 6, 30], [300, 6, 30], 9.0),
+    ]
+    rng = np.random.default_rng(20261214)
+    slack = []
+    for trial in range(25):
+        X = np.array([rng.uniform(-20, 320), rng.uniform(-25, 25), rng.uniform(0, 40)])
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.1, 6.0, size=3)
+        cov = A @ A.T
+        points = ellipsoid_samples(X, cov, 3.0, 300, trial)
+        for cat, bound in zip(phases, clearance_bounds(phases, X, cov, 3.0), strict=True):
+            assert bound.conductor == cat.name
+            got = np.array([getattr(bound, f) for f in COMPONENTS])
+            truth = sampled_minima(cat, points)
+            assert np.all(got <= truth + 1e-9), (trial, cat.name, got, truth)
+            slack.append(truth[0] - got[0])
+    assert float(np.median(slack)) < 0.5  # 300 samples miss the exact minimum by a little
+
+
+SAG_SPAN = Catenary.from_sag("A", [0, 0, 30], [300, 0, 30], 9.0)
+RAY_UP = np.array([1.0, 0.0, 1.0]) / np.sqrt(2.0)
+
+
+@pytest.mark.parametrize(
+    ("X", "cov", "component", "tight_m"),
+    [
+        # A jib 5 m above the conductor's lowest point, its range sigma along the span: the
+        # conductor rises towards it on both sides, which first order (gradient straight
+        # down) cannot see.
+        ([150.0, 0.0, 26.0], np.diag([20.0**2, 0.1**2, 0.1**2]), 0, 0.2),
+        # Under the conductor near its tower, the sigma along a rising ray past the
+        # attachment: beyond it the conductor stops rising, which first order (the span's
+        # slope carried on) cannot see.
+        ([295.0, 0.0, 25.0], 10.0**2 * np.outer(RAY_UP, RAY_UP) + 0.05**2 * np.eye(3), 1, 0.1),
+    ],
+    ids=["distance above the sag", "vertical past the attachment"],
+)
+def test_clearance_bounds_hold_where_first_order_does_not(
+    X: list[float], cov: np.ndarray, component: int, tight_m: float
+) -> None:
+    first = clearance_to(SAG_SPAN, X, cov)
+    linear = [
+        first.distance_m - 3.0 * first.sigma_distance_m,
+        first.vertical_m - 3.0 * first.sigma_vertical_m,
+    ]
+    truth = sampled_minima(SAG_SPAN, ellipsoid_samples(np.asarray(X), cov, 3.0, 2000, 1))
+    assert linear[component] > truth[component] + 0.5  # first order is no bound here
+    (bound,) = clearance_bounds([SAG_SPAN], X, cov, 3.0)
+    got = np.array([getattr(bound, f) for f in COMPONENTS])
+    assert np.all(got <= truth)
+    assert got[component] >= truth[component] - tight_m
+
+
+def test_clearance_bounds_need_a_covariance_and_a_sane_k(level: Catenary) -> None:
+    X = [150.0, 0.0, 1.0]
+    with pytest.raises(InputError, match="covariance"):
+        clearance_bounds([level], X, None, 3.0)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="k_sigma"):
+        clearance_bounds([level], X, np.eye(3), float("nan"))
+    with pytest.raises(InputError, match="no conductors"):
+        clearance_bounds([], X, np.eye(3), 3.0)
+
+
 # --- fitting -----------------------------------------------------------------------------------
 
 
@@ -311,3 +407,11 @@ def test_fit_with_one_attachment_is_refused(level: Catenary) -> None:
 def test_nearest_clearance_of_no_conductors_is_refused() -> None:
     with pytest.raises(InputError, match="no conductors"):
         nearest_clearance([], [0.0, 0.0, 0.0])
+
+
+def test_a_clearance_bound_keeps_only_its_own_nearest_point() -> None:
+    """The result owns a 3-vector, not a view into the sampled curve: a cycle's results are
+    kept after it (status, alarms) and 2049 samples per conductor would stay with them."""
+    cat = Catenary.from_sag("L1", [0, 0, 30], [300, 0, 30], 9.0)
+    (b,) = clearance_bounds([cat], [150, 0, 1], np.diag([0.01, 0.01, 0.04]), 3.0)
+    assert b.nearest_gcs.shape == (3,) and b.nearest_gcs.base is None

@@ -9,7 +9,8 @@ the span. Sag is the vertical distance from the chord's midpoint down to the cur
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import overload
 
@@ -380,3 +381,101 @@ def nearest_clearance(
     if not found:
         raise InputError("no conductors given")
     return min(found, key=lambda c: c.distance_m)
+
+
+_N_BOUND = 2049  # conductor samples per span for the distance bound (0.15 m over 300 m)
+
+
+def _distance_to_ellipsoid(Q: Array, X: Array, cov: Array, k_sigma: float) -> Array:
+    """Distances (m,) of points Q (m, 3) to the ellipsoid {X + d : d' cov^-1 d <= k^2}."""
+    w, V = np.linalg.eigh(cov)
+    a = np.maximum(k_sigma * np.sqrt(np.clip(w, 0.0, None)), 1e-9)  # semi-axes
+    y = (Q - X) @ V
+    outside = np.sum((y / a) ** 2, axis=1) > 1.0
+    # Nearest point a^2 y / (a^2 + t): t > 0 solves sum (a y / (a^2 + t))^2 = 1, decreasing
+    # in t; bisection, vectorised over the points.
+    lo = np.zeros(len(Q))
+    hi = np.sqrt(3.0) * np.max(a * np.abs(y), axis=1) + 1e-9
+    for _ in range(64):
+        t = 0.5 * (lo + hi)
+        g = np.sum((a * y / (a**2 + t[:, None])) ** 2, axis=1)
+        lo = np.where(g > 1.0, t, lo)
+        hi = np.where(g > 1.0, hi, t)
+    p = a**2 * y / (a**2 + hi[:, None])
+    return np.where(outside, np.linalg.norm(y - p, axis=1), 0.0)
+
+
+def _golden_min(f: Callable[[float], float], lo: float, hi: float, iters: int = 60) -> float:
+    """Minimum of a convex f over [lo, hi]."""
+    r = 0.5 * (math.sqrt(5.0) - 1.0)
+    a, b = lo, hi
+    for _ in range(iters):
+        c, d = b - r * (b - a), a + r * (b - a)
+        if f(c) <= f(d):
+            b = d
+        else:
+            a = c
+    return min(f(lo), f(hi), f(0.5 * (a + b)))
+
+
+def _vertical_bound(cat: Catenary, X: Array, cov: Array, k_sigma: float) -> float:
+    """Smallest z_conductor(clip(s)) - z over the k-sigma ellipsoid around X."""
+    u = np.array([cat.direction_gcs[0], cat.direction_gcs[1], 0.0])  # ds/dX
+    ez = np.array([0.0, 0.0, 1.0])
+    s0 = float(cat.s_from_gcs(X)[0])
+    q = float(u @ cov @ u)
+    czu, czz = float(ez @ cov @ u), float(cov[2, 2])
+    if q <= 1e-12 * max(czz, 1e-300):  # no spread along the span: one slice
+        z_top = float(X[2]) + k_sigma * math.sqrt(czz)
+        return float(cat.z_at(min(max(s0, 0.0), cat.span_m))) - z_top
+    rest = math.sqrt(max(czz - czu**2 / q, 0.0))
+    half = k_sigma * math.sqrt(q)  # the ellipsoid's extent in s
+
+    def vertical(t: float) -> float:  # at s0 + t: the conductor less the slice's highest point
+        top = czu * t / q + math.sqrt(max(k_sigma**2 - t * t / q, 0.0)) * rest
+        return float(cat.z_at(min(max(s0 + t, 0.0), cat.span_m))) - (float(X[2]) + top)
+
+    cuts = sorted({-half, half, *(c for c in (-s0, cat.span_m - s0) if -half < c < half)})
+    return min(_golden_min(vertical, a, b) for a, b in zip(cuts, cuts[1:], strict=False))
+
+
+def clearance_bounds(
+    catenaries: Iterable[Catenary], X_gcs: ArrayLike, cov_gcs: ArrayLike, k_sigma: float
+) -> tuple[Clearance, ...]:
+    """Per conductor, the smallest clearance components anywhere within `k_sigma` sigmas of
+    X_gcs: a bound that holds however large the sigma (no sigmas in the results).
+
+    First order alone is no bound when the sigma is large: a far point's range sigma runs to
+    tens of metres, and its ellipsoid reaches past one phase towards another. So:
+    - 3-D distance: the distance of the conductor (sampled, less half a sample step: the
+      distance is 1-Lipschitz along the curve) to the k-sigma ellipsoid, solved exactly;
+    - horizontal: |offset| - k sigma, exact (the offset from the conductor's plane is linear);
+    - vertical: z_conductor(s) - z, minimised over slices of the ellipsoid across the span
+      (on each slice the highest point is closed-form; over s the function is convex on the
+      span and beyond each end, so golden-section search is exact there).
+
+    >>> cat = Catenary.from_sag("L1", [0, 0, 30], [300, 0, 30], 9.0)
+    >>> (b,) = clearance_bounds([cat], [150, 0, 1], np.diag([0.01, 0.01, 0.04]), 3.0)
+    >>> round(b.distance_m, 3), round(b.vertical_m, 6), b.horizontal_m  # 19.4, less 0.074
+    (19.326, 19.4, 0.0)
+    """
+    X = _vector3(X_gcs, "point X_gcs")
+    cov = _covariance(cov_gcs)
+    if cov is None or not (math.isfinite(k_sigma) and k_sigma >= 0.0):
+        raise InputError(f"a clearance bound needs a covariance and k_sigma >= 0, got {k_sigma!r}")
+    bounds = []
+    for cat in catenaries:
+        at_x = clearance_to(cat, X, cov)
+        curve = cat.point_at(np.linspace(0.0, cat.span_m, _N_BOUND))
+        half_step = 0.5 * float(np.max(np.linalg.norm(np.diff(curve, axis=0), axis=1)))
+        to_ellipsoid = _distance_to_ellipsoid(curve, X, cov, k_sigma)
+        nearest = int(np.argmin(to_ellipsoid))
+        distance_m = max(float(to_ellipsoid[nearest]) - half_step, 0.0)
+        vertical_m = _vertical_bound(cat, X, cov, k_sigma)
+        horizontal_m = max(at_x.horizontal_m - k_sigma * at_x.sigma_horizontal_m, 0.0)
+        # a copy: a row view would keep the whole 2049-point curve alive with the result
+        nearest_gcs = curve[nearest].copy()
+        bounds.append(Clearance(cat.name, distance_m, vertical_m, horizontal_m, nearest_gcs))
+    if not bounds:
+        raise InputError("no conductors given")
+    return tuple(bounds)
