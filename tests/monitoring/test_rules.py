@@ -208,6 +208,42 @@ def test_sigma_at_the_limit_is_still_trusted(t220: ThresholdsConfig) -> None:
     )
 
 
+def test_a_large_sigma_that_cannot_change_the_verdict_is_a_trusted_clear(
+    t220: ThresholdsConfig,
+) -> None:
+    """The far counter-jib: 22 m from every conductor with a clearance sigma of 1.4 m. Within
+    3 sigma it stays over every limit (the bounds say 17.5 m at worst), so it is clear, and
+    counts as clear where an alarm was open."""
+    far = obj(clr(distance=22.0, sd=1.4, sh=1.4), xy=(-20.0, 280.0))
+    bounds = (
+        Clearance("A", 17.5, 30.0, 17.0, np.zeros(3)),
+        Clearance("B", 20.0, 32.0, 19.0, np.zeros(3)),
+    )
+    trusted = replace(far, clearance_bounds=bounds)
+    assert isinstance(decide_object("v", far, t220), Refusal)  # no bounds: refused as before
+    verdict = decide_object("v", trusted, t220)
+    assert isinstance(verdict, Decision) and verdict.severity is None
+    known = {clearance_fingerprint("v", -20.0, 280.0): (-20.0, 280.0)}
+    result = evaluate_cycle("v", [trusted], t220, known=known)
+    assert result.refusals == () and result.alarming == ()
+    assert result.fingerprints_seen == frozenset()  # clear: the open alarm counts towards resolving
+
+
+def test_a_large_sigma_whose_bounds_reach_a_limit_is_refused(t220: ThresholdsConfig) -> None:
+    """One conductor's bound inside the notice distance (15 m for a crane at 220 kV) is enough:
+    the sigma could change the verdict, so the point cannot be measured."""
+    bounds = (
+        Clearance("A", 17.5, 30.0, 17.0, np.zeros(3)),
+        Clearance("C", 12.0, 30.0, 11.0, np.zeros(3)),
+    )
+    near = obj(clr(distance=22.0, sd=3.3), xy=(-20.0, 280.0))
+    verdict = decide_object("v", replace(near, clearance_bounds=bounds), t220)
+    assert isinstance(verdict, Refusal) and verdict.reason == "sigma_too_large"
+    assert "within 3 sigma" in verdict.detail and "12.0 m from conductor C" in verdict.detail
+    nan_bound = (Clearance("A", math.nan, 30.0, 17.0, np.zeros(3)),)
+    assert isinstance(decide_object("v", replace(near, clearance_bounds=nan_bound), t220), Refusal)
+
+
 @pytest.mark.parametrize(
     ("measured", "reason"),
     [
@@ -510,3 +546,5 @@ def test_rule_params_are_validated() -> None:
         RuleParams(k_sigma=-1.0)
     with pytest.raises(ValueError, match="cell_m"):
         RuleParams(cell_m=0.0)
+    with pytest.raises(ValueError, match="bound_sigmas"):
+        RuleParams(k_sigma=2.0, bound_sigmas=1.0)  # the bound must be the wider test

@@ -25,8 +25,10 @@ cycle is then "not_measured" (unless it alarms) and counts as clear for no open 
 
 Clear cycles: a fault-free cycle counts as clear for an open clearance alarm only when nothing
 it saw may be that alarm's object: alarming and refused measurements hold their fingerprints
-(rules), a candidate that could not be measured within `CycleParams.hold_radius_px` of the
-alarm's vertical in the left image holds it, and a failed detector holds them all.
+(rules), a candidate that could not be measured holds it when it lies within
+`CycleParams.hold_radius_px` of the vertical of the alarm's position or of a point of its
+footprint in the left image, or when its object's box overlaps one of the footprint's boxes
+(`measure.held_by_unmeasured`), and a failed detector holds them all.
 
 Shutdown: the event is checked between stages (and while waiting for a preset); set before
 the final transaction, the cycle is finished "interrupted" with no alarm written.
@@ -641,6 +643,7 @@ class _Run:
             match_params=p.match,
             view=self.name,
             corridor_m=(view.corridor_near_m, view.corridor_far_m),
+            bound=(p.rules.max_sigma_m, p.rules.bound_sigmas),
         )
 
     def rules(self) -> None:
@@ -780,6 +783,8 @@ class _Run:
             self.calibration.left,
             self.params.hold_radius_px,
             self.ctx.conductors,
+            self.ctx.alarm_footprints,
+            self.params.rules.region_overlap,
         )
 
     def report(

@@ -47,6 +47,9 @@ class Candidate:
     sigma_px: float | None = None  # 1-sigma of the pixel pair, when the source estimated it
     group: str | None = None  # candidates of one object share it (and then one alarm)
     region_left: tuple[float, float, float, float] | None = None  # the object's left box
+    # Set when the source saw an object here but could not measure it (why): the cycle
+    # records it as not measured, which holds the open alarms it may be looking at.
+    unmeasured: str | None = None
 
     def __post_init__(self) -> None:
         if (self.uv_left is None) == (self.box_left is None):
@@ -69,6 +72,8 @@ class Candidate:
                 )
         if self.sigma_px is not None and not (math.isfinite(self.sigma_px) and self.sigma_px > 0):
             raise ValueError(f"sigma_px must be a positive number, got {self.sigma_px}")
+        if self.unmeasured is not None and (self.uv_right is not None or not self.unmeasured):
+            raise ValueError("an unmeasured candidate needs a reason and no uv_right")
 
     @property
     def top_uv_left(self) -> tuple[float, float]:

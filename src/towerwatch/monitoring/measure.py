@@ -22,11 +22,16 @@ from numpy.typing import NDArray
 
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera, depth_m, project
-from towerwatch.geometry.conductor import Catenary, nearest_clearance
+from towerwatch.geometry.conductor import (
+    Catenary,
+    Clearance,
+    clearance_bounds,
+    nearest_clearance,
+)
 from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.triangulation import triangulate
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
-from towerwatch.monitoring.rules import MeasuredObject, Refusal
+from towerwatch.monitoring.rules import Footprint, MeasuredObject, Refusal, box_overlap
 from towerwatch.storage.cycles import MeasurementRecord
 from towerwatch.vision.epipolar import MatchParams, match_along_epipolar
 
@@ -92,8 +97,13 @@ def measure_candidates(
     match_params: MatchParams | None = None,
     view: str = "",
     corridor_m: tuple[float, float] | None = None,
+    bound: tuple[float, float] | None = None,
 ) -> tuple[list[Measured], list[NotMeasured]]:
     """Match, triangulate (drift-corrected `calibration`, GCS) and measure each candidate.
+
+    With `bound` (above_sigma_m, k_sigmas), a point whose largest clearance sigma exceeds
+    above_sigma_m gets its `clearance_bounds` within k_sigmas (the rules' max_sigma_m and
+    bound_sigmas): the rules may still trust it as clear.
 
     With `corridor_m` (near, far: ground distance from the cameras, metres), points outside
     the watched corridor, and points far from the depth of the rest of their group (a
@@ -106,6 +116,9 @@ def measure_candidates(
     for cand in candidates:
         uv_left = cand.top_uv_left
         score: float | None = None
+        if cand.unmeasured is not None:  # the source saw it and could not match it
+            failed.append(NotMeasured(cand, uv_left, "match", cand.unmeasured))
+            continue
         if cand.uv_right is not None:
             # The source's own sigma (a matcher's), never below the floor for window shear.
             own = cand.sigma_px
@@ -144,6 +157,12 @@ def measure_candidates(
             failed.append(NotMeasured(cand, uv_left, "clearance", str(exc)))
             continue
         X_gcs = (float(X[0]), float(X[1]), float(X[2]))
+        worst: tuple[Clearance, ...] = ()
+        sigma_max_m = max(
+            clearance.sigma_distance_m, clearance.sigma_vertical_m, clearance.sigma_horizontal_m
+        )
+        if bound is not None and sigma_max_m > bound[0]:
+            worst = clearance_bounds(conductors, X, cov, bound[1])
         obj = MeasuredObject(
             cand.object_class,
             X_gcs,
@@ -152,6 +171,7 @@ def measure_candidates(
             height_m=X_gcs[2],
             group=cand.group,
             region_left=cand.region_left,
+            clearance_bounds=worst,
         )
         sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         measured.append(
@@ -289,24 +309,36 @@ def held_by_unmeasured(
     camera_left: Camera,
     radius_px: float,
     conductors: Sequence[Catenary],
+    footprints: Mapping[str, Footprint] | None = None,
+    min_overlap: float = 0.3,
 ) -> frozenset[str]:
     """Open alarms an unmeasured candidate may be looking at: not to count as clear.
 
-    An open alarm knows its ground position (x, y); the vertical there, from the ground to
-    10 m above the highest conductor, projects to a segment in the left image. A candidate
-    that could not be measured within `radius_px` of that segment cannot show that the
-    alarm's object is gone.
+    An open alarm knows its ground position (x, y), and its footprint (`footprints`) the
+    ground points and left-image boxes where earlier cycles measured its object. The
+    vertical at each such point, from the ground to 10 m above the highest conductor,
+    projects to a segment in the left image. A candidate that could not be measured within
+    `radius_px` of one of those segments, or whose object's box (`Candidate.region_left`)
+    overlaps one of those boxes by `min_overlap` of the smaller (`rules.box_overlap`: the
+    same object, another part), cannot show that the alarm's object is gone.
     """
     if not not_measured or not known:
         return frozenset()
     z_max_m = max((float(c.sample(64)[:, 2].max()) for c in conductors), default=0.0) + 10.0
     uvs = np.asarray([nm.uv_left for nm in not_measured], dtype=np.float64)
+    boxes = [nm.candidate.region_left for nm in not_measured if nm.candidate.region_left]
     held: set[str] = set()
-    for fingerprint, (x, y) in known.items():
-        ends = np.array([[x, y, 0.0], [x, y, z_max_m]])
-        if np.any(depth_m(camera_left, ends) <= 0.1):
-            continue
-        a, b = project(camera_left, ends)
-        if any(_distance_to_segment_px(p, a, b) <= radius_px for p in uvs):
+    for fingerprint, xy in known.items():
+        footprint = (footprints or {}).get(fingerprint, Footprint())
+        if any(box_overlap(a, b) >= min_overlap for a in boxes for b in footprint.boxes_left):
             held.add(fingerprint)
+            continue
+        for x, y in (xy, *footprint.points_xy):
+            ends = np.array([[x, y, 0.0], [x, y, z_max_m]])
+            if np.any(depth_m(camera_left, ends) <= 0.1):
+                continue
+            a, b = project(camera_left, ends)
+            if any(_distance_to_segment_px(p, a, b) <= radius_px for p in uvs):
+                held.add(fingerprint)
+                break
     return frozenset(held)

@@ -19,10 +19,15 @@ stored `clearance_m` is the measured (best-estimate) 3-D distance; the conservat
 kept in the `Decision` as the basis of the severity.
 
 Trust: a measurement whose largest clearance sigma exceeds `RuleParams.max_sigma_m` (default
-1.0 m), whose numbers are not finite, whose covariance is not a finite symmetric PSD 3x3 matrix,
-or whose top point lies clearly below the ground, is refused with a reason (`Refusal`): it is
-reported, never an alarm. Its fingerprint is still "held" so that an untrustworthy cycle never
-counts towards resolving an open alarm at that place.
+1.0 m) is refused unless that sigma cannot change the verdict: when its `clearance_bounds`
+(per conductor, the smallest clearance components anywhere within `RuleParams.bound_sigmas`,
+default 3, of the point, which the measuring stage computes for such points) are clear of
+every limit, it is a trusted "clear" (a counter-jib 22 m from every conductor, 280 m out,
+has a clearance sigma of 1.4 m and nothing to report). A measurement whose numbers are not
+finite, whose covariance is not a finite symmetric PSD 3x3 matrix, or whose top point lies
+clearly below the ground, is refused with a reason (`Refusal`): it is reported, never an
+alarm. Its fingerprint is still "held" so that an untrustworthy cycle never counts towards
+resolving an open alarm at that place.
 
 Fingerprints: `clearance_fingerprint` (view + GCS ground cell of `cell_m`) with hysteresis: a
 point near an already open alarm of the view (positions passed in as `known`), or near a point
@@ -112,6 +117,7 @@ class RuleParams:
     vertical_corridor_m: float = 3.0  # vertical limits apply within this horizontal offset
     below_ground_m: float = 1.0  # a top point lower than this below ground is refused
     region_overlap: float = 0.3  # a group's box over this share of an alarm's box: its object
+    bound_sigmas: float = 3.0  # over max_sigma_m, still "clear" if clear this many sigmas out
 
     def __post_init__(self) -> None:
         checks = {
@@ -124,6 +130,7 @@ class RuleParams:
             "vertical_corridor_m": self.vertical_corridor_m >= 0.0,
             "below_ground_m": self.below_ground_m >= 0.0,
             "region_overlap": 0.0 < self.region_overlap <= 1.0,
+            "bound_sigmas": self.k_sigma <= self.bound_sigmas <= 10.0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -142,6 +149,9 @@ class MeasuredObject:
     height_m: float  # height of the top point above ground
     group: str | None = None  # points of one object (e.g. one changed region) share a group
     region_left: Box | None = None  # the object's left-image box (u0, v0, u1, v1), pixels
+    # per conductor, the smallest clearance components within RuleParams.bound_sigmas of X_gcs
+    # (no sigmas); the measuring stage computes them when a clearance sigma exceeds max_sigma_m
+    clearance_bounds: tuple[Clearance, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -324,7 +334,7 @@ def _snap_points(
     return points
 
 
-def _overlap(a: Box, b: Box) -> float:
+def box_overlap(a: Box, b: Box) -> float:
     """The intersection of two boxes over the smaller one's area (0-1)."""
     w = min(a[2], b[2]) - max(a[0], b[0])
     h = min(a[3], b[3]) - max(a[1], b[1])
@@ -350,7 +360,7 @@ def _region_alarm(
     for fingerprint, footprint in footprints.items():
         if fingerprint not in known or not footprint.boxes_left:
             continue
-        share = max(_overlap(a, b) for a in boxes for b in footprint.boxes_left)
+        share = max(box_overlap(a, b) for a in boxes for b in footprint.boxes_left)
         theirs = np.array([known[fingerprint], *footprint.points_xy], dtype=np.float64)
         gap_m = float(np.min(np.linalg.norm(xy[:, None, :] - theirs[None, :, :], axis=2)))
         if share >= params.region_overlap and gap_m <= params.snap_max_m:
@@ -408,7 +418,22 @@ def _cov_xy(obj: MeasuredObject) -> np.ndarray | None:
     return cov[:2, :2] if cov.shape == (3, 3) else None
 
 
-def _refusal_reason(obj: MeasuredObject, params: RuleParams) -> tuple[RefusalReason, str] | None:
+def _clear_at_bound(obj: MeasuredObject, thresholds: ThresholdsConfig, params: RuleParams) -> bool:
+    """Whether the object is clear of every limit anywhere within bound_sigmas of its point."""
+    if not obj.clearance_bounds:
+        return False
+    for bound in obj.clearance_bounds:
+        values = (bound.distance_m, bound.vertical_m, bound.horizontal_m)
+        if not all(math.isfinite(float(v)) for v in values):
+            return False
+        if conservative_severity(thresholds, obj.object_class, bound, params) is not None:
+            return False
+    return True
+
+
+def _refusal_reason(
+    obj: MeasuredObject, thresholds: ThresholdsConfig, params: RuleParams
+) -> tuple[RefusalReason, str] | None:
     c = obj.clearance
     values = (
         *obj.X_gcs,
@@ -429,11 +454,15 @@ def _refusal_reason(obj: MeasuredObject, params: RuleParams) -> tuple[RefusalRea
     if not np.allclose(cov, cov.T, rtol=0.0, atol=tol) or np.linalg.eigvalsh(cov).min() < -tol:
         return "bad_covariance", "covariance is not symmetric positive semi-definite"
     sigma = max(c.sigma_distance_m, c.sigma_vertical_m, c.sigma_horizontal_m)
-    if sigma > params.max_sigma_m:
-        return (
-            "sigma_too_large",
-            f"clearance sigma {sigma:.2f} m exceeds the {params.max_sigma_m:.2f} m limit",
-        )
+    if sigma > params.max_sigma_m and not _clear_at_bound(obj, thresholds, params):
+        detail = f"clearance sigma {sigma:.2f} m exceeds the {params.max_sigma_m:.2f} m limit"
+        if obj.clearance_bounds:
+            near = min(obj.clearance_bounds, key=lambda b: b.distance_m)
+            detail += (
+                f", and within {params.bound_sigmas:g} sigma the point may come within a limit "
+                f"({near.distance_m:.1f} m from conductor {near.conductor})"
+            )
+        return "sigma_too_large", detail
     if obj.height_m < -params.below_ground_m:
         return "below_ground", f"top point {-obj.height_m:.2f} m below ground: a mismatch"
     return None
@@ -451,7 +480,7 @@ def decide_object(
     x, y, z = (float(v) for v in obj.X_gcs)
     finite_xy = math.isfinite(x) and math.isfinite(y)
     fingerprint = assign_fingerprint(view, x, y, known, params, _cov_xy(obj)) if finite_xy else None
-    refused = _refusal_reason(obj, params)
+    refused = _refusal_reason(obj, thresholds, params)
     if refused is not None:
         return Refusal(view, fingerprint, obj.object_class, refused[0], refused[1])
     assert fingerprint is not None  # finite positions pass _refusal_reason only
