@@ -15,13 +15,14 @@ from towerwatch.capture.registration import ReferenceFrame
 from towerwatch.capture.rtsp_reader import Frame
 from towerwatch.devices.base import PTZPosition
 from towerwatch.geometry.calibration import StereoCalibration
-from towerwatch.geometry.camera import Camera
+from towerwatch.geometry.camera import Camera, project
 from towerwatch.geometry.triangulation import triangulate
 from towerwatch.monitoring.baseline import BaselineDetector, BaselineParams, object_groups
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import CameraSpec, Obstacle, Scene, load_scene
+from towerwatch.vision.epipolar import MatchParams
 
 Array = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -79,6 +80,15 @@ def _distance_to_crane(X: Array, segments: list[tuple[Array, Array]]) -> float:
         s = float(np.clip((X - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
         best = min(best, float(np.linalg.norm(X - (a + s * ab))))
     return best
+
+
+def _px_to_crane(cam: Camera, uv: tuple[float, float] | None) -> float:
+    """Pixels from uv to the crane's members as `cam` sees them (sampled every ~5 cm)."""
+    assert uv is not None
+    pts = np.vstack(
+        [np.linspace(a, b, 400) for a, b in _crane_segments(_crane(load_scene("demo")))]
+    )
+    return float(np.min(np.linalg.norm(project(cam, pts) - np.asarray(uv), axis=1)))
 
 
 def _turned(spec: CameraSpec, side: str) -> Camera:
@@ -170,10 +180,15 @@ def test_crane_is_found_and_its_top_measured(
 ) -> None:
     cams_now = {s: _turned(getattr(demo, s), s) for s in SIDES} if drifted else home_cams
     inp = _input(references, _render(renderers[1], cams_now, 7), cams_now)
-    cands = BaselineDetector().detect(inp)
+    found = BaselineDetector().detect(inp)
+    cands = [c for c in found if c.unmeasured is None]
     assert cands, "the crane was not detected"
-    assert all(c.source == "baseline" and c.object_class == "other" for c in cands)
+    assert all(c.source == "baseline" and c.object_class == "other" for c in found)
     assert all(c.uv_right is not None and c.score is not None and c.score > 0.8 for c in cands)
+    # a part none of whose points matched goes out unmeasured, at its top on the crane
+    unmatched = [c for c in found if c.unmeasured is not None]
+    assert all(c.uv_right is None for c in unmatched)
+    assert all(_px_to_crane(inp.calibration.left, c.uv_left) < 3.0 for c in unmatched)
     X = _reconstruct(inp, cands)
     crane = _crane(demo)
     segments = _crane_segments(crane)
@@ -204,6 +219,39 @@ def test_change_seen_by_one_camera_only_gives_nothing(
     assert BaselineDetector().detect(inp) == []
 
 
+def test_a_change_both_cameras_see_that_matches_nowhere_goes_out_unmeasured(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    """Every match refused (a ZNCC of 0.999 asked): each changed region of the crane goes
+    out as one candidate at its top, unmeasured, its refusals the reason; nothing guessed."""
+    inp = _input(references, _render(renderers[1], home_cams, 7), home_cams)
+    strict = BaselineParams(match=MatchParams(min_score=0.999))
+    cands = BaselineDetector(strict).detect(inp)
+    assert cands
+    for c in cands:
+        assert c.uv_right is None and c.unmeasured is not None
+        assert "no reliable match for any of the changed region's" in c.unmeasured
+        assert "low score" in c.unmeasured, c.unmeasured
+        assert c.region_left is not None and _px_to_crane(home_cams["left"], c.uv_left) < 3.0
+    assert len(cands) == len({c.uv_left for c in cands})  # one per region
+
+
+def test_a_left_change_whose_epipolar_curve_misses_every_right_change_gives_nothing(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    """The crane in the left frame; in the right one only a patch far below its epipolar
+    curves (a smear on the lens): no camera pair sees one object, so not even unmeasured."""
+    crane_now = _render(renderers[1], home_cams, 8)
+    right = _render(renderers[0], home_cams, 8)["right"].copy()
+    right[950:1010, 100:220] = 255
+    inp = _input(references, {"left": crane_now["left"], "right": right}, home_cams)
+    assert BaselineDetector().detect(inp) == []
+
+
 def test_missing_reference_is_named(
     renderers: tuple[Renderer, Renderer],
     home_cams: dict[str, Camera],
@@ -222,9 +270,9 @@ def test_one_point_per_region_gives_only_top_points(
     references: dict[str, ReferenceFrame],
 ) -> None:
     inp = _input(references, _render(renderers[1], home_cams, 9), home_cams)
-    cands = BaselineDetector(BaselineParams(points_per_region=1)).detect(inp)
-    assert 1 <= len(cands) <= BaselineParams().max_regions
-    X = _reconstruct(inp, cands)
+    found = BaselineDetector(BaselineParams(points_per_region=1)).detect(inp)
+    assert 1 <= len(found) <= BaselineParams().max_regions
+    X = _reconstruct(inp, [c for c in found if c.unmeasured is None])
     assert abs(float(X[:, 2].max()) - _crane(demo).height_m) < TOP_TOLERANCE_M
 
 
@@ -240,3 +288,44 @@ def test_regions_of_one_object_share_a_group_and_one_in_front_does_not() -> None
     assert object_groups(chain, [100.0, 100.0, 100.0], 20, 0.06) == [0, 0, 0]
     with pytest.raises(ValueError, match="merge_range_fraction"):
         BaselineParams(merge_range_fraction=1.0)
+
+
+def test_a_calibration_off_across_its_epipolar_lines_is_matched_across_the_band(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    """The calibration's right principal point 3 px off across its (near-horizontal) epipolar
+    lines, as a survey calibration can be high in the image and far away: on the calibrated
+    curves the hook block no longer matches and goes unmeasured; with the curves moved
+    across the band it is measured, and every measured point lies on the crane."""
+    K = home_cams["right"].K.copy()
+    K[1, 2] += 3.0
+    right_off = Camera(K, home_cams["right"].dist, home_cams["right"].R, home_cams["right"].t)
+    inp = _input(references, _render(renderers[1], home_cams, 7), home_cams)
+    inp = dataclasses.replace(
+        inp, calibration=StereoCalibration((1920, 1080), home_cams["left"], right_off)
+    )
+    on_line = BaselineDetector(BaselineParams(across_steps_px=())).detect(inp)
+    banded = BaselineDetector().detect(inp)
+    n_unmeasured = [sum(c.unmeasured is not None for c in cs) for cs in (on_line, banded)]
+    print(f"\nunmeasured regions on the line / across the band: {n_unmeasured}")
+    assert n_unmeasured[1] < n_unmeasured[0], n_unmeasured
+    # the regions matched across the band: their points lie on the crane (the points matched
+    # on the line stay as they were, biased along slanted members by the 3 px)
+    before = {c.uv_left for c in on_line if c.unmeasured is None}
+    recovered = [c for c in banded if c.unmeasured is None and c.uv_left not in before]
+    assert recovered
+    assert before == {c.uv_left for c in banded if c.unmeasured is None} - {
+        c.uv_left for c in recovered
+    }
+    segments = _crane_segments(_crane(load_scene("demo")))
+    off_m = [_distance_to_crane(x, segments) for x in _reconstruct(inp, recovered)]
+    assert max(off_m) < ON_CRANE_TOLERANCE_M, off_m
+
+
+@pytest.mark.parametrize("steps", [(0.5, 40.0), (1.5, 0.75), (0.0, 1.0), (1.0, 1.0)])
+def test_band_steps_must_rise_within_ten_pixels(steps: tuple[float, ...]) -> None:
+    with pytest.raises(ValueError, match="across_steps_px"):
+        BaselineParams(across_steps_px=steps)
+    assert BaselineParams(across_steps_px=(0.5, 2.0)).across_steps_px == (0.5, 2.0)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from towerwatch.geometry.camera import Camera, project
+from towerwatch.geometry.camera import Camera, normalized_from_pixels, project
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import Obstacle, PoleGrid, Scene, load_scene
@@ -26,7 +26,9 @@ from towerwatch.vision.epipolar import (
     TEXTURELESS,
     EpipolarMatch,
     MatchParams,
+    epipolar_segment_px,
     match_along_epipolar,
+    shifted_across,
 )
 
 Gray = NDArray[np.uint8]
@@ -297,6 +299,32 @@ def test_left_right_check_rejects_a_match_that_points_back_elsewhere() -> None:
     assert m.uv_right is not None and abs(m.uv_right[0] - q) < 0.3, m
 
 
+def test_a_point_hidden_in_the_right_view_is_not_matched_to_its_twin() -> None:
+    """Two like members of a lattice, A and B, 30 px apart along the line in the left image; in
+    the right, A is hidden behind something nearer and only B shows. A's window finds B's as
+    the one peak, and B's window matches back to A best (A happens to look more like it), so
+    the left-right check alone passes a point 30 px off in disparity. B's window also matches
+    B in the left: the right window matches two places, and the point is refused."""
+    left_cam, right_cam = _rectified_pair()
+    rng = np.random.default_rng(6)
+    left = _band_limited((200, 400), 0.0, seed=17)
+    right = _band_limited((200, 400), 0.0, seed=18)
+    member = _band_limited((25, 25), 0.0, seed=19)
+    v, q, a, b = 100, 150, 165, 195  # B's disparity 45 px (11 m); A's truth is hidden
+    right[v - 12 : v + 13, q - 12 : q + 13] = member
+    left[v - 12 : v + 13, a - 12 : a + 13] = member + rng.normal(0, 2, member.shape)
+    left[v - 12 : v + 13, b - 12 : b + 13] = member + rng.normal(0, 6, member.shape)
+    lg = np.clip(left, 0, 255).round().astype(np.uint8)
+    rg = np.clip(right, 0, 255).round().astype(np.uint8)
+    query = (float(a), float(v))
+    m = match_along_epipolar(lg, rg, query, left_cam, right_cam, (8.0, 60.0))
+    assert m.uv_right is None and m.reason.startswith(LEFT_RIGHT), m
+    assert "also matches elsewhere" in m.reason
+    lax = MatchParams(unique_back=False)
+    m = match_along_epipolar(lg, rg, query, left_cam, right_cam, (8.0, 60.0), lax)
+    assert m.uv_right is not None and abs(m.uv_right[0] - q) < 0.5, m  # the twin, passed
+
+
 @pytest.mark.parametrize(
     ("uv", "reason"),
     [
@@ -464,3 +492,50 @@ def test_window_straddling_a_depth_edge_is_refused() -> None:
     assert wrong == 0
     assert edge_refusals >= wrong_without
     assert answered >= 0.5 * n
+
+
+def test_the_epipolar_segment_holds_the_right_pixel_of_every_depth_in_range(
+    cameras: tuple[Camera, Camera],
+) -> None:
+    """Points on one left ray at 40-400 m project within a step of the returned curve; the
+    curve ends where the depth range does."""
+    left, right = cameras
+    uv = (900.0, 500.0)
+    curve = epipolar_segment_px(left, right, uv, (40.0, 400.0), step_px=2.0)
+    assert curve.shape[1] == 2 and len(curve) > 10
+    xn = np.append(normalized_from_pixels(left, np.array([uv]))[0], 1.0)  # undistorted
+    for z in (40.0, 90.0, 400.0):
+        X = left.center_gcs + left.R.T @ (z * xn)
+        uv_r = project(right, X[None])[0]
+        assert float(np.min(np.linalg.norm(curve - uv_r, axis=1))) <= 2.0 + 1e-6  # a step
+    X_far = left.center_gcs + left.R.T @ (2000.0 * xn)  # beyond the range: off the curve's end
+    assert float(np.min(np.linalg.norm(curve - project(right, X_far[None])[0], axis=1))) > 2.0
+    with pytest.raises(ValueError, match="near < far"):
+        epipolar_segment_px(left, right, uv, (400.0, 40.0))
+
+
+def test_shifted_across_moves_the_whole_curve_across_itself(
+    cameras: tuple[Camera, Camera],
+) -> None:
+    """The right camera shifted by 1.5 px across the curve of a left pixel: every point of
+    the curve moves 1.5 px along its normal and none along it; a back-projected pixel keeps
+    its ray when moved with the shift (the back curves move with it); 0 px is the camera."""
+    left, right = cameras
+    uv, depths = (900.0, 500.0), (40.0, 400.0)
+    moved = shifted_across(left, right, uv, depths, 1.5)
+    before = epipolar_segment_px(left, right, uv, depths, step_px=8.0)
+    after = epipolar_segment_px(left, moved, uv, depths, step_px=8.0)
+    chord = before[-1] - before[0]
+    normal = np.array([-chord[1], chord[0]]) / np.linalg.norm(chord)
+    shift = after[0] - before[0]
+    assert shift @ normal == pytest.approx(1.5, abs=1e-6)
+    assert abs(shift @ (chord / np.linalg.norm(chord))) < 1e-6
+    xn = np.append(normalized_from_pixels(left, np.array([uv]))[0], 1.0)
+    for z in (40.0, 150.0, 400.0):  # each depth's pixel moves by the same 1.5 px
+        X = left.center_gcs + left.R.T @ (z * xn)
+        d = project(moved, X[None])[0] - project(right, X[None])[0]
+        assert d == pytest.approx(1.5 * normal, abs=1e-6)
+    ray = normalized_from_pixels(right, np.array([[1000.0, 400.0]]))
+    ray_moved = normalized_from_pixels(moved, np.array([[1000.0, 400.0]]) + 1.5 * normal)
+    assert ray_moved == pytest.approx(ray, abs=1e-9)
+    assert shifted_across(left, right, uv, depths, 0.0) is right

@@ -11,8 +11,19 @@ The simple detector of the surveillance cycle (the dense-stereo one comes later)
    is kept only if it lands inside a (dilated) changed region of the right image: a change seen
    by one camera only, or a match on static background, is not an object.
 
-A region with no reliable match yields nothing: no guesses. Candidates carry the right point,
-so the cycle triangulates them directly.
+A region none of whose points matched, where the right image changed on their curves, is
+tried again with the curves moved a little across themselves (`across_steps_px`, each
+match's checks unchanged, the best score kept): a survey calibration fits its markers near the
+ground but its epipolar geometry can be 1-3 px off high in the image and far away, where a
+crane's thin members then lie beside the curve (the soak's crane at 250 m, issue 6).
+
+A region with no reliable match is never guessed at. When the right image changed somewhere
+on its top's epipolar curve (within the searched depths), both cameras may be seeing it, so it
+goes out as an unmeasured candidate (`Candidate.unmeasured`, the refusals as the reason): the
+cycle records it as not measured, which holds the open alarms it may be looking at (a crane's
+jib matched in one cycle and not in the next must not count as gone). A region with no
+change on that curve is seen by one camera only and yields nothing. Other candidates carry
+the right point, so the cycle triangulates them directly.
 
 4. regions of one object share a group (one alarm): a crane falls apart into several changed
    regions (its hook block hangs on a rope too thin to change, a conductor's band or a gap
@@ -31,11 +42,17 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.errors import TriangulationError
 from towerwatch.geometry.triangulation import linear_point
 from towerwatch.monitoring.detector import Candidate, DetectionInput
 from towerwatch.vision.change import ChangedRegion, ChangeParams, changed_regions
-from towerwatch.vision.epipolar import MatchParams, match_along_epipolar
+from towerwatch.vision.epipolar import (
+    MatchParams,
+    epipolar_segment_px,
+    match_along_epipolar,
+    shifted_across,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +73,13 @@ class BaselineParams:
     right_dilate_px: int = 15  # a match must land within this (px) of a right changed region
     merge_gap_px: int = 20  # regions whose boxes come this near ...
     merge_range_fraction: float = 0.06  # ... at median ranges this close are one object
+    # A region none of whose points matched on the calibrated epipolar curves, where the
+    # right image changed too, is matched again with the curves moved across themselves by
+    # these distances (px), on either side, outward while the score rises: a survey
+    # calibration fits its markers near the ground, but its epipolar geometry can be 1-3 px
+    # off high in the image and far away (a crane's jib at 250 m), where a thin member no
+    # longer lies on the curve. Every check of the match still holds.
+    across_steps_px: tuple[float, ...] = (0.75, 1.5, 2.25, 3.0)
     change: ChangeParams = field(default_factory=ChangeParams)
     match: MatchParams = field(default_factory=MatchParams)
 
@@ -66,11 +90,25 @@ class BaselineParams:
             raise ValueError(f"upper_fraction must be in (0, 1], got {self.upper_fraction}")
         if self.depth_margin < 1.0 or self.min_depth_m <= 0 or self.right_dilate_px < 0:
             raise ValueError("depth_margin must be >= 1, min_depth_m > 0, right_dilate_px >= 0")
+        steps = self.across_steps_px
+        if not all(0.0 <= a < b <= 10.0 for a, b in zip((0.0, *steps), steps, strict=False)):
+            raise ValueError(f"across_steps_px must rise from above 0 to at most 10, got {steps}")
         if not (self.merge_gap_px >= 0 and 0.0 <= self.merge_range_fraction < 1.0):
             raise ValueError(
                 "merge_gap_px must be >= 0 and merge_range_fraction in [0, 1), got "
                 f"{self.merge_gap_px} and {self.merge_range_fraction}"
             )
+
+
+@dataclass(frozen=True)
+class _Views:
+    """What one cycle's points are matched in: its input, both gray images and the right
+    image's (undilated) change mask."""
+
+    inp: DetectionInput
+    left_gray: NDArray[np.uint8]
+    right_gray: NDArray[np.uint8]
+    right_changed: NDArray[np.uint8]
 
 
 def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -88,6 +126,18 @@ def _near_change(changed: NDArray[np.uint8], uv: tuple[float, float], radius_px:
     u0, v0 = max(u - radius_px, 0), max(v - radius_px, 0)
     u1, v1 = min(u + radius_px + 1, w), min(v + radius_px + 1, h)
     return u0 < u1 and v0 < v1 and bool(changed[v0:v1, u0:u1].any())
+
+
+def _unmatched(region: ChangedRegion, n_points: int, why: dict[str, int]) -> Candidate:
+    """A changed region both cameras may see, none of whose points matched: not measured."""
+    reasons = ", ".join(f"{key} {n}" for key, n in sorted(why.items())) or "none tried"
+    return Candidate(
+        uv_left=region.top_uv,
+        source="baseline",
+        region_left=tuple(float(x) for x in region.bbox_px),  # type: ignore[arg-type]
+        unmeasured=f"no reliable match for any of the changed region's {n_points} points "
+        f"({reasons})",
+    )
 
 
 def _side_extremes(region: ChangedRegion, upper_fraction: float) -> list[tuple[float, float]]:
@@ -227,29 +277,77 @@ class BaselineDetector:
         right_changed = np.zeros_like(right_regions[0].mask)
         for region in right_regions:
             right_changed = np.asarray(cv2.max(right_changed, region.mask), dtype=np.uint8)
-        left_gray, right_gray = _gray(inp.pair.left.image), _gray(inp.pair.right.image)
+        left_gray = _gray(inp.pair.left.image)
+        views = _Views(inp, left_gray, _gray(inp.pair.right.image), right_changed)
         depths = self.depth_range_m(inp)
         cal = inp.calibration
         found: dict[int, list[tuple[Candidate, float]]] = {}  # region: (candidate, range m)
         refused: dict[str, int] = {}
         base = 0.5 * (cal.left.center_gcs[:2] + cal.right.center_gcs[:2])
+        unmatched: list[Candidate] = []
         for k, region in enumerate(left_regions[: p.max_regions]):
-            for uv in self._points(left_gray, region):
-                m = match_along_epipolar(
-                    left_gray, right_gray, uv, cal.left, cal.right, depths, p.match
-                )
-                if m.uv_right is None:
-                    key = m.reason.split(":")[0]
-                    refused[key] = refused.get(key, 0) + 1
-                    continue
-                if not _near_change(right_changed, m.uv_right, p.right_dilate_px):
-                    refused["outside right change"] = refused.get("outside right change", 0) + 1
-                    continue
-                try:
-                    X = linear_point(cal, uv, m.uv_right)
-                except TriangulationError:
-                    refused["parallel rays"] = refused.get("parallel rays", 0) + 1
-                    continue
+            points = self._points(left_gray, region)
+            why: dict[str, int] = {}  # this region's refusals
+            tried = [self._match(views, uv, why) for uv in points]
+            matched = [hit for hit, _ in tried]
+            if not any(matched) and self._seen_right(region, right_changed, inp, depths):
+                matched = [
+                    self._match_band(views, uv, score, why)
+                    for uv, (_, score) in zip(points, tried, strict=True)
+                ]
+                if not any(matched):
+                    unmatched.append(_unmatched(region, len(points), why))
+            for key, n in why.items():
+                refused[key] = refused.get(key, 0) + n
+            hits = [m for m in matched if m is not None]
+            if hits:
+                found[k] = [(c, float(np.hypot(*(X[:2] - base)))) for c, X in hits]
+        out = self._grouped(left_regions, found)
+        logger.info(
+            "view %s: baseline: %d regions left, %d right, %d candidates in %.2f s "
+            "(%d objects, %d unmatched); refused %s",
+            inp.view,
+            len(left_regions),
+            len(right_regions),
+            len(out),
+            time.perf_counter() - t0,
+            len({c.group for c in out}),
+            len(unmatched),
+            refused or "none",
+        )
+        return out + unmatched
+
+    def _match(
+        self,
+        views: _Views,
+        uv: tuple[float, float],
+        why: dict[str, int],
+        cam_right: Camera | None = None,
+    ) -> tuple[tuple[Candidate, NDArray[np.float64]] | None, float]:
+        """uv matched into the right image (against cam_right, the calibration's by default)
+        and triangulated with the calibration, with the match's score (nan: no peak); None,
+        its refusal counted in `why`."""
+        cal = views.inp.calibration
+        m = match_along_epipolar(
+            views.left_gray,
+            views.right_gray,
+            uv,
+            cal.left,
+            cal.right if cam_right is None else cam_right,
+            self.depth_range_m(views.inp),
+            self.params.match,
+        )
+        key = m.reason.split(":")[0]
+        if m.uv_right is not None and not _near_change(
+            views.right_changed, m.uv_right, self.params.right_dilate_px
+        ):
+            key = "outside right change"
+        elif m.uv_right is not None:
+            try:
+                X = linear_point(cal, uv, m.uv_right)
+            except TriangulationError:
+                key = "parallel rays"
+            else:
                 cand = Candidate(
                     uv_left=uv,
                     uv_right=m.uv_right,
@@ -258,20 +356,55 @@ class BaselineDetector:
                     score=m.score,
                     sigma_px=m.sigma_px,
                 )
-                found.setdefault(k, []).append((cand, float(np.hypot(*(X[:2] - base)))))
-        out = self._grouped(left_regions, found)
-        logger.info(
-            "view %s: baseline: %d regions left, %d right, %d candidates in %.2f s "
-            "(%d objects); refused %s",
-            inp.view,
-            len(left_regions),
-            len(right_regions),
-            len(out),
-            time.perf_counter() - t0,
-            len({c.group for c in out}),
-            refused or "none",
+                return (cand, X), m.score
+        why[key] = why.get(key, 0) + 1
+        return None, m.score
+
+    def _match_band(
+        self,
+        views: _Views,
+        uv: tuple[float, float],
+        score_on_line: float,
+        why: dict[str, int],
+    ) -> tuple[Candidate, NDArray[np.float64]] | None:
+        """uv matched with the epipolar curve moved across itself by `across_steps_px` on
+        either side, outward while the score rises (past the member it only falls); the
+        best-scoring match kept. A point with no peak on the line (textureless, at the
+        border) is not tried."""
+        cal, depths = views.inp.calibration, self.depth_range_m(views.inp)
+        best: tuple[Candidate, NDArray[np.float64]] | None = None
+        if np.isfinite(score_on_line):
+            for side in (-1.0, 1.0):
+                before = score_on_line
+                for step in self.params.across_steps_px:
+                    cam = shifted_across(cal.left, cal.right, uv, depths, side * step)
+                    hit, score = self._match(views, uv, {}, cam)
+                    if hit is not None and (best is None or score > (best[0].score or 0.0)):
+                        best = hit
+                    if not score > before:
+                        break
+                    before = score
+        if best is None:
+            why["refused across the band too"] = why.get("refused across the band too", 0) + 1
+        return best
+
+    def _seen_right(
+        self,
+        region: ChangedRegion,
+        right_changed: NDArray[np.uint8],
+        inp: DetectionInput,
+        depths: tuple[float, float],
+    ) -> bool:
+        """Whether the right image changed anywhere the region's top may appear: on its
+        epipolar curve within the searched depths."""
+        step = float(max(self.params.right_dilate_px, 1))
+        curve = epipolar_segment_px(
+            inp.calibration.left, inp.calibration.right, region.top_uv, depths, step
         )
-        return out
+        return any(
+            _near_change(right_changed, (float(u), float(v)), self.params.right_dilate_px)
+            for u, v in curve
+        )
 
     def _grouped(
         self, regions: list[ChangedRegion], found: dict[int, list[tuple[Candidate, float]]]

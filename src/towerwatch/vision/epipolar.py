@@ -43,8 +43,11 @@ along an edge parallel to the epipolar line, or the peak is much flatter than th
 texture implies, as for a look-alike); the halves of the window disagree on where the match
 lies (a depth edge or an occlusion: see `_halves_disagree`); or matching back from the right
 point along its epipolar curve in the left image does not land within `max_lr_px` of
-`uv_left`. On the Middlebury 2014 motorcycle pair the half-window check cuts the share of
-answers wrong by more than 2 px from 10 % to 5 % (benchmarks/run_match.py).
+`uv_left`, or lands there with a second distinct peak competing (`unique_back`: the right
+window matches two places of the left, as when the point is hidden in the right view and a
+twin member of a lattice beside it was matched). On the Middlebury 2014 motorcycle pair the
+half-window check cuts the share of answers wrong by more than 2 px from 10 % to 5 %
+(benchmarks/run_match.py).
 Images in, numbers out: no I/O.
 """
 
@@ -123,6 +126,9 @@ class MatchParams:
     # sigma_px also scaled by the peak's excess residual (`_excess_residual`); off in the
     # daemon's own matching until its far-object sigmas are checked (see the module notes)
     residual_sigma: bool = False
+    # the back search's own ambiguity test: a right window matching two places of the left
+    # curve (a point hidden in the right view whose twin was matched instead) is refused
+    unique_back: bool = True
 
     def __post_init__(self) -> None:
         if self.window_px < 3 or self.window_px % 2 == 0:
@@ -316,6 +322,46 @@ def _curve(
     w: Array = np.asarray(np.interp(s, s_dense, w_dense), dtype=np.float64)
     uv = project(cam_to, _points_on_ray(ray, w))
     return _Curve(ray, uv, w, s)
+
+
+def epipolar_segment_px(
+    cam_from: Camera,
+    cam_to: Camera,
+    uv_from: tuple[float, float],
+    depth_range_m: tuple[float, float],
+    step_px: float = 2.0,
+) -> Array:
+    """Pixels (n, 2) of cam_to where the scene point seen at uv_from in cam_from can appear
+    within depth_range_m (cam_from's z, metres), every step_px along the curve; (0, 2) when
+    that whole stretch of the ray is behind cam_to."""
+    near, far = depth_range_m
+    if not (0.0 < near < far and step_px > 0.0):
+        raise ValueError(f"need 0 < near < far and step_px > 0, got {depth_range_m}, {step_px}")
+    curve = _curve(_ray(cam_from, uv_from), cam_to, depth_range_m, step_px)
+    return curve.uv if curve is not None else np.empty((0, 2), dtype=np.float64)
+
+
+def shifted_across(
+    cam_from: Camera,
+    cam_to: Camera,
+    uv_from: tuple[float, float],
+    depth_range_m: tuple[float, float],
+    offset_px: float,
+) -> Camera:
+    """cam_to with its principal point moved offset_px across the epipolar curve of uv_from
+    (its chord's left normal), so that the whole curve, and the back curves of its pixels,
+    move with it: the epipolar geometry of a calibration that is off by that much there."""
+    seg = epipolar_segment_px(cam_from, cam_to, uv_from, depth_range_m, step_px=8.0)
+    if len(seg) < 2 or offset_px == 0.0:
+        return cam_to
+    chord = seg[-1] - seg[0]
+    length = float(np.hypot(*chord))
+    if length < 1e-9:
+        return cam_to
+    normal = np.array([-chord[1], chord[0]]) / length
+    K = cam_to.K.copy()
+    K[:2, 2] += offset_px * normal
+    return Camera(K, cam_to.dist, cam_to.R, cam_to.t)
 
 
 def _at_arc(curve: _Curve, cam_to: Camera, s_px: float) -> tuple[float, float]:
@@ -761,9 +807,17 @@ def match_along_epipolar(
     back = _match_back(left, template_right, uv_right, curve.ray, cam_left, cam_right, depths, p)
     if back is None:
         return _refuse(f"{LEFT_RIGHT}: no back-match for ({uv_right[0]:.1f}, {uv_right[1]:.1f})")
-    miss = math.hypot(back[0] - u, back[1] - v)
+    uv_back, back_peak = back
+    miss = math.hypot(uv_back[0] - u, uv_back[1] - v)
     if miss > p.max_lr_px:
         return _refuse(f"{LEFT_RIGHT}: back-match lands {miss:.1f} px from uv_left", peak.score)
+    if p.unique_back and _ambiguous(back_peak, p):
+        return _refuse(
+            f"{LEFT_RIGHT}: the right window also matches elsewhere in the left "
+            f"({back_peak.second:.2f} against {back_peak.score:.2f}): a point hidden in the "
+            "right view, its twin matched instead?",
+            peak.score,
+        )
     return EpipolarMatch(uv_right, peak.score, sigma, "")
 
 
@@ -776,8 +830,9 @@ def _match_back(
     cam_right: Camera,
     depths_left: tuple[float, float],
     p: MatchParams,
-) -> tuple[float, float] | None:
-    """Where the right window at uv_right matches best along its epipolar curve in the left."""
+) -> tuple[tuple[float, float], _Peak] | None:
+    """Where the right window at uv_right matches best along its epipolar curve in the left,
+    with the peak (its rivals scored when `p.unique_back`)."""
     h, w = left.shape
     if not _inside(np.array([uv_right]), (w, h), p.window_px // 2 + _CUBIC_MARGIN_PX)[0]:
         return None
@@ -791,8 +846,8 @@ def _match_back(
     curve = _curve(_ray(cam_right, uv_right), cam_left, (near, far), p.step_px)
     if curve is None:
         return None
-    found = _search(template_right, left, curve, p, rivals=False)
+    found = _search(template_right, left, curve, p, rivals=p.unique_back)
     if found is None:
         return None
     s_best = float(curve.s_px[found.peak.index]) + found.peak.offset_px
-    return _at_arc(curve, cam_left, s_best)
+    return _at_arc(curve, cam_left, s_best), found.peak
