@@ -14,7 +14,7 @@ import pytest
 
 from towerwatch.sim.faults import Faults
 from towerwatch.sim.rtp_jpeg import encode_jpeg, parse_baseline_jpeg
-from towerwatch.sim.rtsp_server import RtspServer
+from towerwatch.sim.rtsp_server import ENCODE_DECAY, RtspServer, next_tick
 
 USER, PASSWORD = "admin", "secret"
 
@@ -201,3 +201,34 @@ def test_auth_fail_refuses_good_credentials_and_drop_resets_connections(
     assert server.clients == 0
     with pytest.raises((ConnectionError, OSError)):  # refused at connect or reset at once
         Client(server.url).request("OPTIONS")
+
+
+def offered_ticks(encode_s: float, seconds: float, seed: int, period_s: float = 0.1) -> list[float]:
+    """The ticks a stream offers frames at when each encode takes encode_s +- 20 %, scheduled
+    as the producer loop does: encode, wait for the tick, offer, pick the next tick."""
+    rng = np.random.default_rng(seed)
+    now, estimate, ticks = 0.0, 0.0, []
+    tick = next_tick(now, period_s, 0.0, estimate)
+    while tick < seconds:
+        spent = encode_s * rng.uniform(0.8, 1.2)
+        now += spent
+        estimate = max(spent, ENCODE_DECAY * estimate)
+        now = max(now, tick)
+        ticks.append(round(tick / period_s))
+        tick = next_tick(max(tick, now), period_s, 0.0, estimate)
+    return ticks
+
+
+def test_a_stream_that_keeps_up_ticks_every_period() -> None:
+    ticks = offered_ticks(0.02, 30.0, seed=1)
+    assert set(np.diff(ticks)) == {1} and len(ticks) >= 299
+
+
+def test_two_starved_streams_fall_back_to_common_ticks() -> None:
+    """A loaded box: each encode takes two periods or more, differently per stream. Their
+    frames still share ticks (as synchronized cameras dropping frames would), so a pair grab
+    finds two frames of one instant; each stream keeps at least a third of the rate it can."""
+    left, right = offered_ticks(0.17, 60.0, seed=2), offered_ticks(0.23, 60.0, seed=3)
+    common = set(left) & set(right)
+    assert len(common) >= 0.9 * min(len(left), len(right))
+    assert len(left) >= 60.0 / 0.17 / 3 and len(right) >= 60.0 / 0.23 / 3

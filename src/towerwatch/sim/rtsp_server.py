@@ -3,7 +3,8 @@
 One server serves one stream path (Hikvision's `/Streaming/Channels/101` by default) to any
 number of clients. A producer thread ticks at `fps` on a grid of the monotonic clock (so two
 servers in one process are frame-locked, like cameras with synchronized clocks; `phase_s`
-shifts the grid), asks `frame_source()` for a BGR image one tick ahead, encodes it once and
+shifts the grid; a starved server ticks on a coarser grid of the same clock, see
+`next_tick`), asks `frame_source()` for a BGR image one tick ahead, encodes it once and
 fans the RTP packets out to every playing session. Each session has its own sender thread and
 a two-frame queue, so a slow client loses whole frames and never delays the others.
 
@@ -111,6 +112,7 @@ class RtspServer:
         self._last_frame: _EncodedFrame | None = None
         self.frames_encoded = 0
         self.encode_s_total = 0.0
+        self.last_encode_s = 0.0  # JPEG encoding of the last frame, without the source
         self.source_errors = 0
 
     def __repr__(self) -> str:
@@ -276,6 +278,7 @@ class RtspServer:
         t0 = time.perf_counter()
         try:
             image = np.ascontiguousarray(self.frame_source())
+            t_image = time.perf_counter()  # the source may wait for a paint: not the encoder's
             parts = parse_baseline_jpeg(encode_jpeg(image, self.jpeg_quality))
         except Exception:  # a renderer bug must not kill the stream thread: logged and counted
             self.source_errors += 1
@@ -286,21 +289,23 @@ class RtspServer:
             return None
         frame = _EncodedFrame(tuple(rtp_payloads(parts, self.max_packet_bytes)), len(parts.scan))
         self.frames_encoded += 1
-        self.encode_s_total += time.perf_counter() - t0
+        t1 = time.perf_counter()
+        self.encode_s_total += t1 - t0
+        self.last_encode_s = t1 - t_image
         return frame
-
-    def _next_tick(self, after: float) -> float:
-        period = 1.0 / self.fps
-        return (math.floor((after - self.phase_s) / period) + 1) * period + self.phase_s
 
     def _produce_loop(self) -> None:
         pending: _EncodedFrame | None = None
-        tick = self._next_tick(time.monotonic())
+        period = 1.0 / self.fps
+        encode_s = 0.0  # a decaying maximum of the encode time, for the next tick's grid
+        tick = next_tick(time.monotonic(), period, self.phase_s, encode_s)
         dropped = False
         while not self._stop.is_set():
             if pending is None and self._playing() and not self.faults.stream_stall:
                 pending = self._last_frame if self.faults.frozen_frame else None
-                pending = pending or self._encode()
+                if pending is None:
+                    pending = self._encode()
+                    encode_s = max(self.last_encode_s, ENCODE_DECAY * encode_s)
             if self._stop.wait(max(0.0, tick - time.monotonic())):
                 return
             if self.faults.stream_drop:
@@ -317,7 +322,32 @@ class RtspServer:
                     for conn in self._playing():
                         conn.offer(pending, tick)
                     pending = None
-            tick = self._next_tick(max(tick, time.monotonic()))
+            tick = next_tick(max(tick, time.monotonic()), period, self.phase_s, encode_s)
+
+
+ENCODE_DECAY = 0.5  # per frame: one slow encode is soon forgotten, steady starvation is not
+MAX_STRIDE = 16  # ticks: the slowest a starved stream gets, 1.6 s at 10 fps
+HEADROOM = 1.2  # a stride's period over the encode time it must fit
+
+
+def next_tick(after: float, period_s: float, phase_s: float, encode_s: float) -> float:
+    """The next tick an encode of `encode_s` started at `after` can make, on a grid that every
+    server of the process shares (phase_s aside).
+
+    While encoding keeps up the grid is every period; a starved stream (the box is loaded, the
+    encode takes longer than a period) ticks on the smallest power-of-two multiple of the period
+    that fits the encode, so the two streams of a starved pair fall back to common ticks, as
+    synchronized cameras would, instead of drifting onto different ones that no pair grab
+    within its skew limit can match.
+
+    >>> round(next_tick(10.03, 0.1, 0.0, 0.02), 3), round(next_tick(10.03, 0.1, 0.0, 0.25), 3)
+    (10.1, 10.4)
+    """
+    stride = 1
+    while stride * period_s < HEADROOM * encode_s and stride < MAX_STRIDE:
+        stride *= 2
+    grid = stride * period_s
+    return (math.floor((after + encode_s - phase_s) / grid) + 1) * grid + phase_s
 
 
 _AUTH_FIELD = re.compile(r'(\w+)\s*=\s*(?:"([^"]*)"|([^\s,]+))')
