@@ -1,21 +1,36 @@
 """Fault-injection soak, long form; prints a Markdown section.
 
     .venv/bin/python benchmarks/run_soak.py [--cycles 1000] [--seed 2027] [--log soak.json]
+        [--settle-s 0.3 --poll-s 0.1] [--p-fault 0.12] [--heap-diff 300,1400 --heap-frames 1]
+
+The 10,000-cycle form: `MALLOC_ARENA_MAX=2` (as the systemd unit sets it), `--settle-s 0.1
+--poll-s 0.05` (the simulated domes land exactly, so a shorter still-streak loses nothing)
+and `--p-fault 0.06` (about 9 % of cycles faulted, over the 5 % the target asks) bring it
+from about 3.8 h to about 2 h.
 
 The code of tests/soak/test_soak.py, run for more cycles: the same plan generator, the same
 daemon-side monitor (baseline detector, health check, store-and-forward) against the simulated
 pair in a child process, the same checks and figures. Each check's verdict goes in the table;
 the exit status is 1 when one fails. `--log` writes the plan and per-cycle log as JSON.
 Progress on stderr.
+
+`--heap-diff K1,K2` looks for what the Python heap keeps: tracemalloc (with `--heap-frames`
+frames per allocation) snapshots the daemon's side after cycles K1 and K2, and the
+allocation sites whose size changed most between them are printed on stderr (the decoded
+frames in flight swing by 6 MB each way). One frame per site costs little; 12 made cycles
+about ten times slower.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import gc
 import os
 import statistics
 import sys
 import tempfile
+import tracemalloc
 from collections import Counter
 from pathlib import Path
 
@@ -26,7 +41,11 @@ from test_soak import (  # noqa: E402
     CAMERA_FAULTS,
     FD_GROWTH_MAX,
     GRAB_TIMEOUT_S,
+    HEAP_CURVE_EVERY,
     KINDS,
+    MAP_PREFIX,
+    P_FAULT_START,
+    PARAMS,
     PY_HEAP_GROWTH_MAX,
     RSS_GROWTH_MAX,
     RSS_TRIM_GROWTH_MAX,
@@ -40,7 +59,9 @@ from test_soak import (  # noqa: E402
     check_resources,
     check_store,
     figures,
+    heap_snapshot,
     recoveries,
+    resource_samples,
     run_soak,
     write_log,
 )
@@ -110,8 +131,51 @@ def raw_rss_blocks(result: SoakResult, block: int = 100) -> list[str]:
     return [
         f"Raw RSS, MB, median of the quiet cycles per {block} cycles (from cycle): "
         + ", ".join(meds)
-        + ". The Python heap and the trimmed RSS stay flat: what grows is memory glibc keeps "
-        "free for reuse, and it levels off.",
+        + ".",
+        "",
+    ]
+
+
+def heap_course(result: SoakResult) -> list[str]:
+    """A paragraph: the Python heap at one quiet cycle per HEAP_CURVE_EVERY."""
+    points = [
+        f"{k}: {result.logs[k].res['py_kb'] / 1024:.2f}"
+        for k in resource_samples(result.plan)["curve"]
+        if "py_kb" in result.logs[k].res
+    ]
+    if len(points) < 3:
+        return []
+    return [
+        f"Python heap (tracemalloc, frames in flight left out), MB, at the first quiet cycle "
+        f"of every {HEAP_CURVE_EVERY} (cycle: MB): " + ", ".join(points) + ".",
+        "",
+    ]
+
+
+def mapping_growth(result: SoakResult, top: int = 6) -> list[str]:
+    """A paragraph: resident memory by mapping class (after malloc_trim), base and end
+    medians, the classes that changed most."""
+    samples = resource_samples(result.plan)
+    meds = {}
+    for name in ("base", "end"):
+        logs = [result.logs[k] for k in samples[name]]
+        keys = {key for g in logs for key in g.res if key.startswith(MAP_PREFIX)}
+        meds[name] = {key: statistics.median(g.res.get(key, 0) for g in logs) for key in keys}
+    keys = set(meds["base"]) | set(meds["end"])
+    if not keys:
+        return []
+    change = {key: meds["end"].get(key, 0) - meds["base"].get(key, 0) for key in keys}
+    worst = sorted(keys, key=lambda key: -abs(change[key]))[:top]
+    total = sum(change.values())
+    return [
+        "Resident memory by mapping (/proc/self/smaps after malloc_trim, median of the base "
+        f"and end cycles; all mappings {total / 1024:+.1f} MB), changed most: "
+        + ", ".join(
+            f"{key.removeprefix(MAP_PREFIX)} {meds['base'].get(key, 0) / 1024:.1f} → "
+            f"{meds['end'].get(key, 0) / 1024:.1f} MB"
+            for key in worst
+        )
+        + ".",
         "",
     ]
 
@@ -127,8 +191,11 @@ def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, f
         "",
         f"Machine: {machine()}; 1-minute load average {loads[0]:.1f} before the run and "
         f"{loads[1]:.1f} after (other jobs shared the cores). `benchmarks/run_soak.py --cycles "
-        f"{args.cycles} --seed {args.seed}`: {f['cycles']} cycles in {f['runtime_s'] / 60:.1f} "
-        "min. The daemon's `Monitor` (baseline detector, camera health check after every",
+        f"{args.cycles} --seed {args.seed} --settle-s {args.settle_s:g} --poll-s {args.poll_s:g} "
+        f"--p-fault {args.p_fault:g}`, MALLOC_ARENA_MAX "
+        f"{os.environ.get('MALLOC_ARENA_MAX', 'unset')}, MALLOC_MMAP_THRESHOLD_ "
+        f"{os.environ.get('MALLOC_MMAP_THRESHOLD_', 'unset')}: {f['cycles']} cycles in "
+        f"{f['runtime_s'] / 60:.1f} min. The daemon's `Monitor` (baseline detector, camera health check after every",
         "cycle, store-and-forward with a spool, drained after every cycle as the drain job",
         "would) on the production adapters (ONVIF left, ISAPI right), RTSP readers and SQLite",
         "(WAL), against the simulated demo pair in a child process (exact preset landings,",
@@ -156,8 +223,7 @@ def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, f
         f"Intrusions: {f['intrusions']} ({f['intrusion_cycles']} cycles, "
         f"{f['intrusion_cycles_alarming']} of them alarming); clearance alarms per intrusion: "
         + ", ".join(f"{n} intrusions with {a}" for a, n in sorted(intr.items()))
-        + " (the crane's jib and mast are changed regions of their own, so some placements "
-        "open two alarms, always in the same cycle). "
+        + ". "
         f"{f['clearance_alarms']} clearance alarms, refreshed to {f['clearance_observations']} "
         f"observations; device alarms by code {f['device_alarms_by_code']}. "
         f"{f['queued_cycles']} cycles queued on disk while the database was locked "
@@ -181,6 +247,8 @@ def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, f
         f"{res['range']['threads_min']:.0f}-{res['range']['threads_max']:.0f} |",
         "",
         *raw_rss_blocks(result),
+        *heap_course(result),
+        *mapping_growth(result),
         "Cycle wall time (`run_view_cycle`), median / max: "
         + "; ".join(
             f"{k} {v['median']:.2f} / {v['max']:.2f} s ({v['n']})" for k, v in f["wall_s"].items()
@@ -193,19 +261,85 @@ def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, f
     return "\n".join(out)
 
 
+class HeapDiff:
+    """Snapshots of the daemon's heap after two cycles; the sites that grew between them."""
+
+    def __init__(self, at: tuple[int, int]) -> None:
+        self.at = at
+        self.snapshots: dict[int, tracemalloc.Snapshot] = {}
+
+    def __call__(self, k: int) -> None:
+        if k in self.at:
+            gc.collect()
+            self.snapshots[k] = heap_snapshot()
+            log(f"heap snapshot after cycle {k}")
+
+    def report(self, top: int = 25) -> list[str]:
+        """The `top` sites (full tracebacks) by size change, as text."""
+        first, last = (self.snapshots.get(k) for k in self.at)
+        if first is None or last is None:
+            return [f"heap diff: no snapshot at {self.at} (the run has fewer cycles)"]
+        n = self.at[1] - self.at[0]
+        diffs = last.compare_to(first, "traceback")
+        grew = sum(d.size_diff for d in diffs)
+        out = [
+            f"heap: {grew / 1024:+.1f} KiB over cycles {self.at[0]}-{self.at[1]} "
+            f"({grew / n:+.0f} B per cycle); the sites that changed most:"
+        ]
+        for d in diffs[:top]:
+            out.append(
+                f"{d.size_diff / 1024:+9.1f} KiB {d.count_diff:+7d} blocks "
+                f"({d.size / 1024:.1f} KiB in {d.count} now)"
+            )
+            out.extend(f"      {line}" for line in d.traceback.format(most_recent_first=True))
+        return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=2027)
     ap.add_argument("--log", type=Path, default=None, help="write the per-cycle log as JSON")
+    ap.add_argument("--settle-s", type=float, default=PARAMS.settle_s)
+    ap.add_argument("--poll-s", type=float, default=PARAMS.poll_s)
+    ap.add_argument("--p-fault", type=float, default=P_FAULT_START)
+    ap.add_argument(
+        "--heap-diff",
+        default=None,
+        metavar="K1,K2",
+        help="print what the heap grew by between cycles K1 and K2, by site",
+    )
+    ap.add_argument("--heap-frames", type=int, default=1)
     args = ap.parse_args()
+    heap = None
+    if args.heap_diff is not None:
+        try:
+            k1, k2 = (int(x) for x in args.heap_diff.split(","))
+        except ValueError:
+            ap.error(f"--heap-diff needs two cycle numbers K1,K2, got {args.heap_diff!r}")
+        if not 0 <= k1 < k2 < args.cycles:
+            ap.error(f"--heap-diff needs 0 <= K1 < K2 < {args.cycles}")
+        heap = HeapDiff((k1, k2))
+        tracemalloc.start(args.heap_frames)  # before the soak's own start, which defers to it
+    params = dataclasses.replace(PARAMS, settle_s=args.settle_s, poll_s=args.poll_s)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="towerwatch-soak-") as tmp:
-        result = run_soak(args.cycles, args.seed, Path(tmp), log)
+        result = run_soak(
+            args.cycles,
+            args.seed,
+            Path(tmp),
+            log,
+            params=params,
+            p_fault=args.p_fault,
+            after_cycle=heap,
+        )
     load_after = os.getloadavg()[0]
     if args.log is not None:
         write_log(result, args.log)
     print(markdown(result, args, (load_before, load_after)))
+    if heap is not None:
+        for line in heap.report():
+            log(line)
     failed = [name for name, check in CHECKS if check(result)]
     for name in failed:
         log(f"FAILED: {name}")

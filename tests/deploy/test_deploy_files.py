@@ -32,6 +32,12 @@ def _unit() -> dict[str, list[str]]:
     return values
 
 
+def test_unit_caps_the_malloc_arenas() -> None:
+    # Without the cap, glibc keeps one arena per worker thread and resident memory steps up.
+    env = dict(v.partition("=")[::2] for v in _unit()["Service.Environment"])
+    assert env.get("MALLOC_ARENA_MAX") == "2"
+
+
 def test_unit_is_a_hardened_notify_service() -> None:
     unit = _unit()
     expected = {

@@ -54,6 +54,12 @@ Bugs the soak found, each fixed and pinned with the numbers it measured:
   `test_rules.py::test_a_part_never_measured_before_takes_the_alarm_its_box_overlaps`);
 - a cycle after a locked database did not see the alarm the queued cycle had raised
   (`test_cycle.py::test_with_the_database_locked_the_results_wait_on_disk_and_arrive_once_it_is_back`).
+- the crane at (-24, 250) was matched only at its counter-jib in some cycles (its jib's
+  region dropped silently); once that clear-at-any-sigma point was trusted, those cycles
+  counted as clear and the alarm resolved under the standing crane: a region both cameras
+  may see that matches nowhere now goes out unmeasured and holds its object's alarm
+  (`test_baseline.py::test_a_change_both_cameras_see_that_matches_nowhere_goes_out_unmeasured`,
+  `test_measure_consistency.py::test_an_unmeasured_part_holds_the_alarm_of_its_object`).
 
 TW_TEST_SOAK_CYCLES sets the number of cycles (default 300: 8-12 min on two shared cores),
 TW_TEST_SOAK_SEED the seed, TW_TEST_SOAK_DUMP a path for the plan and per-cycle log as JSON.
@@ -62,6 +68,7 @@ Run as a script (`--serve-sim PORT`), this file is the child serving the simulat
 
 from __future__ import annotations
 
+import bisect
 import ctypes
 import dataclasses
 import errno
@@ -69,6 +76,7 @@ import gc
 import json
 import logging
 import os
+import re
 import signal
 import sqlite3
 import statistics
@@ -135,6 +143,7 @@ INTRUSION_CYCLES = (4, 8)
 GAP_CYCLES = (6, 10)  # > resolve_after_n (3) plus a fault window: alarms resolve between
 BASELINE_CYCLE = 50  # resources are compared from here to the end
 CYCLES_FLAT = 10  # cycles in each median of the resource comparison
+HEAP_CURVE_EVERY = 250  # cycles between the heap's course samples (long runs)
 # The leak criterion: what Python and numpy hold (tracemalloc; 30-55 MB, +0.6-1.4 % measured).
 PY_HEAP_GROWTH_MAX = 0.05
 # RSS after malloc_trim (memory in use, native buffers included): +3 % typical, up to +8 %
@@ -294,8 +303,9 @@ def _switches(kind: str, rng: np.random.Generator) -> tuple[dict[str, Any], dict
     return {}, {}
 
 
-def make_plan(cycles: int, seed: int) -> Plan:
-    """A seeded plan of fault windows and intrusions over `cycles` cycles."""
+def make_plan(cycles: int, seed: int, p_fault: float = P_FAULT_START) -> Plan:
+    """A seeded plan of fault windows and intrusions over `cycles` cycles; `p_fault`: the
+    chance a window starts at an eligible cycle."""
     if cycles < WARMUP_CYCLES + TAIL_CYCLES + 10:
         raise ValueError(f"a soak needs at least {WARMUP_CYCLES + TAIL_CYCLES + 10} cycles")
     rng = np.random.default_rng(seed)
@@ -314,7 +324,7 @@ def make_plan(cycles: int, seed: int) -> Plan:
     deck: list[str] = []
     k = WARMUP_CYCLES
     while k <= last - 1:
-        if rng.random() >= P_FAULT_START:
+        if rng.random() >= p_fault:
             k += 1
             continue
         if not deck:
@@ -397,6 +407,51 @@ def _status() -> dict[str, str]:
     return dict(line.split(":", 1) for line in lines if ":" in line)
 
 
+MAP_PREFIX = "map:"  # resources() keys of the resident memory by mapping class
+_SO_SUFFIX = re.compile(r"(\.cpython-[^.]*|-[0-9a-f]{8}.*)$")  # "-1a2b3c4d", ".cpython-311-..."
+
+
+def resident_by_mapping() -> dict[str, int]:
+    """This process's resident memory (kB) by mapping class, from /proc/self/smaps:
+    "[heap]" (glibc's main arena), "anon" (its other arenas, large mmap'd blocks, thread
+    stacks), each shared library by name ("libavcodec", "cv2.abi3"), and "files" for the
+    rest. Native growth shows where it lives: a library's own pages, or malloc's."""
+    out: Counter[str] = Counter()
+    name = "anon"
+    try:
+        lines = Path("/proc/self/smaps").read_text().splitlines()
+    except OSError:
+        return {}
+    for line in lines:
+        head = line.split(None, 5)
+        if len(head) >= 5 and "-" in head[0] and ":" in head[3]:  # a mapping's header
+            path = head[5].strip() if len(head) > 5 else ""
+            if not path:
+                name = "anon"
+            elif path.startswith("["):
+                name = path
+            elif ".so" in path:
+                name = _SO_SUFFIX.sub("", Path(path).name.split(".so")[0])
+            else:
+                name = "files"
+        elif line.startswith("Rss:"):
+            out[name] += int(line.split()[1])
+    return {f"{MAP_PREFIX}{k}": v for k, v in out.items() if v}
+
+
+def heap_snapshot() -> tracemalloc.Snapshot:
+    """What tracemalloc traces of the daemon's side. Left out: the soak's own log, and the
+    log records pytest's capture keeps for the fixture's whole setup (thousands of fault
+    warnings; a daemon's go to journald). Neither is the daemon's memory."""
+    ours = [
+        tracemalloc.Filter(False, __file__),
+        tracemalloc.Filter(False, "*tracemalloc*"),
+        tracemalloc.Filter(False, logging.__file__),
+        tracemalloc.Filter(False, "*/_pytest/*"),
+    ]
+    return tracemalloc.take_snapshot().filter_traces(ours)
+
+
 def resources(sample: bool = False) -> dict[str, int]:
     """This process's RSS (kB), open file descriptors and OS threads. With `sample`, also
     the live Python heap (kB traced by tracemalloc after a full collection, the soak's own
@@ -417,20 +472,11 @@ def resources(sample: bool = False) -> dict[str, int]:
         gc.collect()  # garbage in reference cycles is not a leak (a frame pair may wait)
         frames_kb = 0
         if tracemalloc.is_tracing():
-            # Left out: the soak's own log, and the log records pytest's capture keeps for
-            # the fixture's whole setup (thousands of fault warnings; a daemon's go to
-            # journald). Neither is the daemon's memory.
-            ours = [
-                tracemalloc.Filter(False, __file__),
-                tracemalloc.Filter(False, "*tracemalloc*"),
-                tracemalloc.Filter(False, logging.__file__),
-                tracemalloc.Filter(False, "*/_pytest/*"),
-            ]
-            traces = tracemalloc.take_snapshot().filter_traces(ours)
+            traces = heap_snapshot()
             frames = [
                 t
                 for t in traces.traces
-                if t.size >= FRAME_MIN_BYTES and t.traceback[0].filename.endswith(READER_FILE)
+                if t.size >= FRAME_MIN_BYTES and t.traceback[-1].filename.endswith(READER_FILE)
             ]
             frames_kb = sum(t.size for t in frames) // 1024
             out["frames_held"] = len(frames)
@@ -441,6 +487,7 @@ def resources(sample: bool = False) -> dict[str, int]:
         except (OSError, AttributeError):  # not glibc: the raw figure stands
             pass
         out["rss_trim_kb"] = int(_status()["VmRSS"].split()[0]) - frames_kb
+        out.update(resident_by_mapping())  # after the trim, frames in flight included
     return out
 
 
@@ -507,7 +554,9 @@ class SoakResult:
     fd_kinds: dict[str, dict[str, int]]  # "base", "end": open descriptors by target
 
 
-def _monitor(rig: Rig, ends: dict[str, Any], data_dir: Path, session_factory: Any) -> Monitor:
+def _monitor(
+    rig: Rig, ends: dict[str, Any], data_dir: Path, session_factory: Any, params: CycleParams
+) -> Monitor:
     """The daemon's monitor over the rig's adapters and readers, with a spool."""
     shim = SimpleNamespace(
         cameras={side: SimpleNamespace(endpoints=lambda s=side: ends[s]) for side in SIDES}
@@ -530,7 +579,7 @@ def _monitor(rig: Rig, ends: dict[str, Any], data_dir: Path, session_factory: An
         rig.cameras,
         rig.readers,
         detector_factories=(BaselineDetector,),
-        params=PARAMS,
+        params=params,
         grab_timeout_s=GRAB_TIMEOUT_S,
         store=store,
     )
@@ -551,11 +600,17 @@ def run_soak(
     work_dir: Path,
     progress: Callable[[str], None] | None = None,
     trace_memory: bool = True,
+    params: CycleParams = PARAMS,
+    p_fault: float = P_FAULT_START,
+    after_cycle: Callable[[int], None] | None = None,
 ) -> SoakResult:
     """Run the plan of `cycles` cycles; the log and the store's facts afterwards.
 
-    `trace_memory`: run tracemalloc for the Python-heap figure (it slows cycles down)."""
-    plan = make_plan(cycles, seed)
+    `trace_memory`: run tracemalloc for the Python-heap figure (it slows cycles down).
+    `params`: the cycle's PTZ timing (the long form may settle faster than the CI soak).
+    `p_fault`: as make_plan's. `after_cycle(k)`: called once cycle k is logged (the long
+    form's heap snapshots)."""
+    plan = make_plan(cycles, seed, p_fault)
     say = progress or (lambda _msg: None)
     tally = LogTally()
     ours = logging.getLogger("towerwatch")
@@ -574,11 +629,11 @@ def run_soak(
         try:
             say("calibrating ...")
             rig.calibrate(seed=seed)
-            monitor = _monitor(rig, sim.ends, data_dir, make_session_factory(engine))
+            monitor = _monitor(rig, sim.ends, data_dir, make_session_factory(engine), params)
             lock = DatabaseLock(rig.database_url.removeprefix("sqlite:///"))
             fds: dict[str, dict[str, int]] = {}
             with DiskFull() as disk:
-                logs = _drive(plan, sim, monitor, lock, disk, say, fds, trace_memory)
+                logs = _drive(plan, sim, monitor, lock, disk, say, fds, trace_memory, after_cycle)
             db = _db_facts(monitor, data_dir)
         finally:
             engine.dispose()
@@ -619,15 +674,16 @@ def _drive(
     say: Callable[[str], None],
     fds: dict[str, dict[str, int]],
     trace_memory: bool,
+    after_cycle: Callable[[int], None] | None = None,
 ) -> list[CycleLog]:
     logs: list[CycleLog] = []
     samples = resource_samples(plan)
-    sampled = set(samples["base"]) | set(samples["end"])
+    sampled = set(samples["base"]) | set(samples["end"]) | set(samples["curve"])
     tracing = trace_memory and not tracemalloc.is_tracing()
     if tracing:
         tracemalloc.start()
     try:
-        _cycles(plan, sim, monitor, lock, disk, say, fds, logs, sampled, samples)
+        _cycles(plan, sim, monitor, lock, disk, say, fds, logs, sampled, samples, after_cycle)
     finally:
         if tracing:
             tracemalloc.stop()
@@ -648,6 +704,7 @@ def _cycles(
     logs: list[CycleLog],
     sampled: set[int],
     samples: dict[str, list[int]],
+    after_cycle: Callable[[int], None] | None = None,
 ) -> None:
     for k in range(plan.cycles):
         w, intr = plan.window_at(k), plan.intrusion_at(k)
@@ -676,12 +733,14 @@ def _cycles(
             log.error = f"{type(exc).__name__}: {exc}"[:500]
             logger.exception("soak cycle %d failed", k)
         else:
-            log.outcome = out.outcome
+            # Copies made here: the heap figure leaves this file's allocations out, and the
+            # log must not count as the daemon's memory (a 550-cycle diff: ~0.13 KB a cycle).
+            log.outcome = _here(out.outcome)
             log.codes = tuple(f"{f.code}:{f.camera}" for f in out.faults)
-            log.fault_text = out.fault[:300] if out.fault else None
+            log.fault_text = _here(out.fault[:300]) if out.fault else None
             log.queued = out.queued
-            log.snapshot = out.snapshot_path
-            log.alarms_returned = out.alarms_raised
+            log.snapshot = _here(out.snapshot_path) if out.snapshot_path else None
+            log.alarms_returned = tuple(int(str(a)) for a in out.alarms_raised)
         log.wall_s = time.perf_counter() - t0
         try:  # the daemon's health job
             monitor.health_check()
@@ -694,11 +753,19 @@ def _cycles(
         if k in (samples["base"][0], samples["end"][-1]):
             fds["base" if k == samples["base"][0] else "end"] = fd_kinds()
         logs.append(log)
+        if after_cycle is not None:
+            after_cycle(k)
         if k % 25 == 0 or k == plan.cycles - 1:
             say(
                 f"cycle {k}/{plan.cycles}: {log.outcome} ({log.fault or 'no fault'}, "
                 f"{'intrusion' if intr else 'clear'}) {log.wall_s:.1f} s, {log.res}"
             )
+
+
+def _here(text: str) -> str:
+    """A copy of text allocated in this file (str slicing and join may hand back the same
+    object)."""
+    return text.encode().decode()
 
 
 def _db_facts(monitor: Monitor, data_dir: Path) -> DbFacts:
@@ -951,7 +1018,11 @@ def resource_samples(plan: Plan) -> dict[str, list[int]]:
         for k in range(start, plan.cycles)
         if plan.window_at(k) is None and plan.intrusion_at(k) is None
     ]
-    return {"base": ks[:CYCLES_FLAT], "end": ks[-CYCLES_FLAT:]}
+    # one more per block of HEAP_CURVE_EVERY cycles: the heap's course (a bounded cache
+    # levels off, a leak keeps climbing)
+    steps = range(0, ks[-1] + 1, HEAP_CURVE_EVERY) if ks else range(0)
+    curve = sorted({ks[bisect.bisect_left(ks, b)] for b in steps})
+    return {"base": ks[:CYCLES_FLAT], "end": ks[-CYCLES_FLAT:], "curve": curve}
 
 
 RESOURCE_KEYS = ("py_kb", "rss_kb", "rss_trim_kb", "fds", "threads")
@@ -962,7 +1033,8 @@ def resource_figures(result: SoakResult) -> dict[str, dict[str, float]]:
     base on. rss_trim_kb is the RSS after malloc_trim, sampled in those cycles only."""
     samples = resource_samples(result.plan)
     out: dict[str, dict[str, float]] = {}
-    for name, ks in samples.items():
+    for name in ("base", "end"):
+        ks = samples[name]
         logs = [result.logs[k] for k in ks]
         out[name] = {
             key: float(statistics.median(g.res.get(key, 0) for g in logs)) for key in RESOURCE_KEYS
@@ -1153,3 +1225,20 @@ if __name__ == "__main__":
         serve_sim(int(sys.argv[2]))
     else:
         sys.exit("usage: test_soak.py --serve-sim BASE_PORT (the soak's child process)")
+
+
+def test_resident_memory_by_mapping_adds_up_and_sees_an_anonymous_block() -> None:
+    """The classes sum to the process's RSS, and 64 MB of touched pages show as malloc's:
+    under "anon" when malloc maps the block on its own, under "[heap]" when the main arena
+    had that much free already (after the soak in the same process, it has)."""
+    before = resident_by_mapping()
+    rss_kb = int(_status()["VmRSS"].split()[0])
+    assert abs(sum(before.values()) - rss_kb) < 0.05 * rss_kb, (sum(before.values()), rss_kb)
+    block = np.ones(64 * 1024 * 1024, dtype=np.uint8)  # touched: resident
+    after = resident_by_mapping()
+    grown = {k: after.get(k, 0) - before.get(k, 0) for k in after.keys() | before.keys()}
+    malloc_classes = {f"{MAP_PREFIX}anon", f"{MAP_PREFIX}[heap]"}
+    assert sum(grown.get(k, 0) for k in malloc_classes) > 60 * 1024, grown
+    libraries = {k: v for k, v in grown.items() if k not in malloc_classes}
+    assert all(v < 4 * 1024 for v in libraries.values()), libraries
+    del block
