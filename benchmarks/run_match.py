@@ -286,7 +286,10 @@ def real_pair_section(n_queries: int, seed: int) -> str:
     lg = cv2.imread(str(d / "left.png"), cv2.IMREAD_GRAYSCALE)
     rg = cv2.imread(str(d / "right.png"), cv2.IMREAD_GRAYSCALE)
     c = calibration_from_dict(cal)
-    variants = {"now, half-window check off": (epipolar, epipolar.MatchParams(half_tol_px=0))}
+    variants = {
+        "now, back-match uniqueness off": (epipolar, epipolar.MatchParams(unique_back=False)),
+        "now, half-window check off": (epipolar, epipolar.MatchParams(half_tol_px=0)),
+    }
     before = before_module()
     if before is not None:
         variants[f"before ({BEFORE_COMMIT[:7]})"] = (before, None)
