@@ -97,14 +97,27 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Demo]:
                     proc.kill()
 
 
-def _wait_for(fn: Any, deadline_s: float, what: str) -> Any:
+def _wait_for(fn: Any, deadline_s: float, what: str, explain: Any = None) -> Any:
     t_end = time.monotonic() + deadline_s
     while time.monotonic() < t_end:
         value = fn()
         if value:
             return value
         time.sleep(1.0)
-    pytest.fail(f"{what} within {deadline_s:.0f} s")
+    pytest.fail(f"{what} within {deadline_s:.0f} s" + (f"; {explain()}" if explain else ""))
+
+
+def _recent_cycles(demo: Demo, n: int = 12) -> str:
+    """The view's last n cycles (outcome, fault text, stage times): why a wait ran out."""
+    r = demo.get("viewer", "/api/v1/cycles", view=VIEW, limit=str(n))
+    if r.status_code != 200:
+        return f"cycles: HTTP {r.status_code}"
+    rows = [
+        f"#{c['id']} {c['started'][11:19]} {c['trigger']} {c['outcome']}: "
+        f"{(c['fault'] or '')[:160]} {c.get('stage_timings_s')}"
+        for c in r.json()["items"]
+    ]
+    return "last cycles, newest first: " + " | ".join(rows)
 
 
 def test_ready_line_names_the_api_and_one_key_per_role(demo: Demo) -> None:
@@ -256,22 +269,33 @@ def test_the_alarm_resolves_after_the_crane_leaves(demo: Demo) -> None:
         r = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="active")
         return r.status_code == 200 and not any(_on_the_crane(a) for a in r.json()["items"])
 
-    _wait_for(resolved, 6 * CYCLE_INTERVAL_S + 30.0, "the crane's alarm did not resolve")
+    _wait_for(
+        resolved,
+        6 * CYCLE_INTERVAL_S + 30.0,
+        "the crane's alarm did not resolve",
+        lambda: _recent_cycles(demo),
+    )
     gone = demo.get("viewer", "/api/v1/alarms", kind="clearance", state="resolved").json()
     crane = [a for a in gone["items"] if _on_the_crane(a)]
     assert crane and all(a["resolved_at"] for a in crane)
 
 
-def _cycle_now(demo: Demo, within_s: float = 90.0) -> Any:
-    """POST /admin/cycles, asked again after Retry-After while a scheduled cycle (or the new
-    calibration's reference capture) holds the view: 409 busy is the API's answer then."""
+def _when_free(send: Any, within_s: float = 90.0) -> Any:
+    """send(), asked again after Retry-After while a scheduled cycle (or a reference capture)
+    holds the view: 409 busy, with Retry-After, is the API's answer then."""
     deadline = time.monotonic() + within_s
     while True:
-        r = demo.post("admin", "/api/v1/admin/cycles", {"view": VIEW})
-        if r.status_code != 409 or time.monotonic() > deadline:
+        r = send()
+        busy = r.status_code == 409 and "Retry-After" in r.headers
+        if not busy or time.monotonic() > deadline:
             return r
         assert "in a cycle or a reference capture" in r.text, r.text
         time.sleep(float(r.headers["Retry-After"]))
+
+
+def _cycle_now(demo: Demo, within_s: float = 90.0) -> Any:
+    """POST /admin/cycles once the view is free."""
+    return _when_free(lambda: demo.post("admin", "/api/v1/admin/cycles", {"view": VIEW}), within_s)
 
 
 def test_recalibrating_over_standing_alarms_needs_force_and_keeps_seeing_them(
@@ -282,12 +306,14 @@ def test_recalibrating_over_standing_alarms_needs_force_and_keeps_seeing_them(
     path = f"/api/v1/admin/calibrations/{new}/activate"
     assert demo.post("operator", path, None).status_code == 403
     # The notices of the objects standing in the zone stay open: activating needs force ...
-    assert demo.post("admin", path, None).status_code == 409
-    activated = demo.post("admin", path, None, force="true")
-    assert activated.status_code == 200, activated.text
+    # (a scheduled cycle holding the view answers 409 busy too: asked again then)
+    refused = _when_free(lambda: demo.post("admin", path, None))
+    assert refused.status_code == 409 and "force" in refused.text, refused.text
+    activated = _when_free(lambda: demo.post("admin", path, None, force="true"))
+    assert activated.status_code == 200, f"{activated.text}; {_recent_cycles(demo)}"
     assert _active_calibration(demo) == new != old
     cycle = _cycle_now(demo)
-    assert cycle.status_code == 200, cycle.text
+    assert cycle.status_code == 200, f"{cycle.text}; {_recent_cycles(demo)}"
     body = cycle.json()
     assert body["calibration_id"] == new
     assert body["registration_residual_px"] < 0.5
