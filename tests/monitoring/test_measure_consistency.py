@@ -84,6 +84,29 @@ def test_two_points_of_one_object_that_disagree_are_both_refused(
     assert measured == [] and {f.stage for f in failed} == {"consistency"}
 
 
+def test_a_pair_of_points_is_checked_against_each_other_not_their_midpoint(
+    cal: StereoCalibration, conductors: list[Catenary]
+) -> None:
+    """The demo's stereo detector once grouped a crane's hook (253 m) with the tree 320 m
+    behind it: each 34 m from their midpoint passed the 15 % tolerance, and the tree took
+    the crane's alarm. A pair 68 m apart in range is refused; a crane's mast top and jib tip
+    30 m apart in range at 90-120 m are one object."""
+    hook = _candidate(cal, [-12.0, 253.0, 10.0], "stereo:2")
+    tree = _candidate(cal, [-10.5, 321.0, 11.0], "stereo:2")
+    measured, failed = measure_candidates(
+        [hook, tree], BLANK, BLANK, cal, conductors, (54.0, 400.0), corridor_m=(60.0, 400.0)
+    )
+    assert measured == []
+    assert [f.candidate for f in failed] == [hook, tree]
+    assert all("two objects or a mismatch" in f.reason for f in failed), failed
+    mast_top = _candidate(cal, [-8.0, 120.0, 30.0], "stereo:3")
+    jib_tip = _candidate(cal, [-6.0, 91.0, 24.0], "stereo:3")
+    measured, failed = measure_candidates(
+        [mast_top, jib_tip], BLANK, BLANK, cal, conductors, (54.0, 400.0), corridor_m=(60.0, 400.0)
+    )
+    assert [m.candidate for m in measured] == [mast_top, jib_tip] and failed == []
+
+
 def test_points_with_a_large_clearance_sigma_get_bounds_within_k_sigma(
     cal: StereoCalibration, conductors: list[Catenary]
 ) -> None:

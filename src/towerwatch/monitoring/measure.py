@@ -229,7 +229,20 @@ def _consistent(
             failed.append(NotMeasured(m.candidate, m.uv_left, "consistency", reason))
             continue
         ranges = by_group.get(m.obj.group or "", [])
-        if len(ranges) >= 2:
+        if len(ranges) == 2:
+            # No majority, and a median half-way between would pass two objects 70 m apart
+            # (a hook at 253 m grouped with the tree 320 m behind it): each point against the
+            # other, the metres for an object's extent doubled as the two ends' spread.
+            other = ranges[1] if ranges[0] == d else ranges[0]
+            tol = max(2.0 * GROUP_DEPTH_TOLERANCE_M, GROUP_DEPTH_TOLERANCE_FRACTION * min(d, other))
+            if abs(d - other) > tol:
+                reason = (
+                    f"at {d:.0f} m, but the other point of its object is at {other:.0f} m: "
+                    "two objects or a mismatch"
+                )
+                failed.append(NotMeasured(m.candidate, m.uv_left, "consistency", reason))
+                continue
+        elif len(ranges) > 2:
             median = float(np.median(ranges))
             tol = max(GROUP_DEPTH_TOLERANCE_M, GROUP_DEPTH_TOLERANCE_FRACTION * median)
             if abs(d - median) > tol:
