@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 from rtsp_helpers import CounterSource, decode_counter, psnr_db
 
@@ -253,3 +254,25 @@ def test_hikvision_style_url_with_query_and_lower_case_path(serve: Serve, read: 
     url = server.url.replace("Channels", "channels") + "?transportmode=unicast"
     reader = read("left", url)
     assert reader.wait_state({StreamState.STREAMING}, 10)
+
+
+def test_frames_are_decoded_into_reused_buffers_and_a_held_frame_is_never_overwritten(
+    serve: Serve, read: Read
+) -> None:
+    """The reader decodes into a pool of four arrays. Frames let go of are decoded into
+    again; one kept (here for 30 frames more) keeps its picture, and no later frame shares
+    its memory."""
+    reader = read("left", serve(CounterSource(640, 360)).url)
+    kept = _frames(reader, 1)[0]
+    number = decode_counter(kept.image)
+    later, seq = [], kept.seq
+    for _ in range(30):
+        f = reader.wait_frame(seq, 5.0)
+        assert f is not None, reader.health()
+        assert not np.shares_memory(f.image, kept.image)
+        later.append(decode_counter(f.image))
+        seq = f.seq
+        del f  # let it go: its buffer may be decoded into again
+    assert decode_counter(kept.image) == number < later[0]
+    assert later == sorted(later) and len(set(later)) == 30
+    assert reader.pool.reused >= 20 and len(reader.pool) <= 4, vars(reader.pool)

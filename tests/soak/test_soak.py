@@ -110,6 +110,7 @@ from sqlalchemy import event, select  # noqa: E402
 from sqlalchemy.exc import OperationalError  # noqa: E402
 
 from net_support import free_base_port  # noqa: E402
+from towerwatch.capture.rtsp_reader import POOL_FRAMES  # noqa: E402
 from towerwatch.config.loader import config_from_dict  # noqa: E402
 from towerwatch.monitoring import snapshot as snapshot_mod  # noqa: E402
 from towerwatch.monitoring.baseline import BaselineDetector  # noqa: E402
@@ -154,9 +155,10 @@ RSS_TRIM_GROWTH_MAX = 0.10
 # so only a gross leak guard here.
 RSS_GROWTH_MAX = 0.25
 FD_GROWTH_MAX = 4
-# Decoded frames the readers may hold at once: each one's latest and the one in decoding,
-# and a pair the cycle just let go of; a leak of frames would pass this within a few cycles.
-FRAMES_HELD_MAX = 8  # seen: 0-4 per sample over 160 cycles
+# Decoded frames alive at once: each reader's pool of reused decode targets (POOL_FRAMES,
+# allocated as needed, kept) and any frame decoded outside it while the pool was busy; a
+# leak of frames would pass this within a few cycles.
+FRAMES_HELD_MAX = 2 * POOL_FRAMES + 4
 FRAME_MIN_BYTES = 1 << 20  # a decoded frame: 6 MB at 1920x1080 BGR
 READER_FILE = str(Path("towerwatch") / "capture" / "rtsp_reader.py")
 
@@ -457,11 +459,11 @@ def resources(sample: bool = False) -> dict[str, int]:
     the live Python heap (kB traced by tracemalloc after a full collection, the soak's own
     log left out) and the RSS once glibc returned its free pages (malloc_trim).
 
-    Decoded frames the RTSP readers hold at that moment (their latest frame and the one
-    being decoded: 6 MB each, 0-3 of them at any sample) are counted apart, as
-    `frames_held`, and left out of the heap and RSS figures: one frame more or less in
-    flight moved a 10-cycle median of the heap by 19 % (a 300-cycle run "grew" 38 %). The
-    count has its own bound, so a leak of frames still shows."""
+    Decoded frames alive at that moment (the RTSP readers' pools of reused decode targets,
+    6 MB each, and any frame decoded outside them) are counted apart, as `frames_held`, and
+    left out of the heap and RSS figures: one frame more or less in flight moved a 10-cycle
+    median of the heap by 19 % (a 300-cycle run "grew" 38 %). The count has its own bound,
+    so a leak of frames still shows."""
     status = _status()
     out = {
         "rss_kb": int(status["VmRSS"].split()[0]),

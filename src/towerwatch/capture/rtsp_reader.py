@@ -9,6 +9,9 @@ capture time plus a transport and decode latency that is about equal for both ca
 held up on the way (a busy encoder or link) also carries `delay_s`, its lag beyond the quickest
 of the last LAG_WINDOW_FRAMES, so that it counts as old as it is.
 
+Frames are decoded into a small `FramePool` of reused arrays: a published frame's array is
+written again only once nobody holds it, so a consumer may keep a frame as long as it likes.
+
 A watchdog thread derives the state (connecting, streaming, stalled, frozen, down) from the
 timestamps and logs every change. A stalled stream is ended by FFmpeg's read timeout and
 reopened with exponential backoff; a frozen one is reported (the pair grabber refuses it).
@@ -33,6 +36,8 @@ from urllib.parse import quote, unquote, urlsplit, urlunsplit
 import cv2
 import numpy as np
 
+from towerwatch.capture.frame_pool import FramePool
+
 logger = logging.getLogger(__name__)
 
 FFMPEG_OPTIONS_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
@@ -42,6 +47,8 @@ FFMPEG_DEFAULTS = {"rtsp_transport": "tcp", "fpsprobesize": "0"}
 # Live frames whose lag (arrival minus stream clock) gives the quickest recent delivery: 5 s
 # at 10 fps, short against any clock drift between camera and host.
 LAG_WINDOW_FRAMES = 50
+# Decode targets per reader: its latest frame, the cycle's pair, one in decoding, one spare.
+POOL_FRAMES = 4
 _ENV_LOCK = threading.Lock()
 
 
@@ -189,6 +196,7 @@ class RtspReader:
         self.watchdog_period_s = watchdog_period_s
         self.burst_tolerance_s = burst_tolerance_s
         self._rng = random.Random()
+        self.pool = FramePool(POOL_FRAMES)
         self._stop = threading.Event()
         self._cond = threading.Condition()
         self._threads: list[threading.Thread] = []
@@ -414,8 +422,11 @@ class RtspReader:
         prev_lag_s: float | None = None
         recent_lags_s: deque[float] = deque(maxlen=LAG_WINDOW_FRAMES)
         published = False
+        image: np.ndarray | None = None
         while not self._stop.is_set():
-            ok, image = cap.read()
+            image = None  # the last frame's buffer: free again once no Frame holds it
+            target = self.pool.free()
+            ok, image = cap.read(target) if target is not None else cap.read()
             t_mono = time.monotonic()
             t_utc = datetime.now(UTC)
             if not ok or image is None:
@@ -426,6 +437,8 @@ class RtspReader:
                     )
                     logger.warning("%s: %s; reconnecting", self.name, self._last_error)
                 return published
+            self.pool.decoded(image, target)
+            target = None
             lag_s = t_mono - cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
             live = prev_lag_s is not None and lag_s > prev_lag_s - self.burst_tolerance_s
             prev_lag_s = lag_s
