@@ -4,7 +4,8 @@ A 1920 x 1080 BGR frame is 6.2 MB, and a reader decodes 10 to 25 of them a secon
 allocated afresh is carved out of glibc's main arena once its dynamic mmap threshold has
 risen (docs/reliability.md, resident memory), and the arena's resident size then drifts with
 how frames and the cycle's own allocations interleave. A fixed threshold maps every frame
-instead, at 1.5x the CPU per frame. Decoding into a few reused arrays avoids both.
+instead, at 1.14x the CPU per frame (`benchmarks/run_frame_alloc.py`). Decoding into a few
+reused arrays avoids both.
 
 A buffer is handed out again only when nothing outside the pool refers to it: no `Frame`,
 no view of it, no array exported from it (CPython's reference count says so). A consumer
