@@ -27,7 +27,7 @@ from towerwatch.config.loader import config_from_dict
 from towerwatch.config.models import TowerConfig
 from towerwatch.devices.base import PTZCamera, PTZPosition
 from towerwatch.fileio import write_json_atomic
-from towerwatch.formats.calibration_file import calibration_to_dict
+from towerwatch.formats.calibration_file import calibration_from_dict, calibration_to_dict
 from towerwatch.geometry.calibrate import calibrate_survey
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import project
@@ -115,7 +115,7 @@ def site() -> Iterator[Site]:
 def make_monitor(tmp_path: Path) -> Iterator[Callable[..., Monitor]]:
     engines = []
 
-    def make(site: Site, **view_fields: Any) -> Monitor:
+    def make(site: Site, params: CycleParams = FAST, **view_fields: Any) -> Monitor:
         data_dir = tmp_path / "data"
         data_dir.mkdir(exist_ok=True)
         cfg = _config(site.pair, data_dir, **view_fields)
@@ -129,7 +129,7 @@ def make_monitor(tmp_path: Path) -> Iterator[Callable[..., Monitor]]:
             make_session_factory(engine),
             site.cameras,
             site.readers,
-            params=FAST,
+            params=params,
             grab_timeout_s=30.0,
         )
 
@@ -402,6 +402,42 @@ def test_calibration_import_cache_and_unusable_references(
     alarms = _device_alarms(monitor, "no_active_calibration")
     assert [(a.view, a.active) for a in alarms] == [("span-a", True)]
     assert "reference frame" in alarms[0].message
+
+
+@pytest.mark.slow
+def test_the_loaded_calibration_is_oriented_on_its_reference_pair(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    for side in SIDES:
+        site.pair.cameras[side].ptz.goto_preset("1")
+    cal_path = _calibration_file(site, tmp_path / "span.json")
+    survey = calibration_from_dict(json.loads(cal_path.read_text()))
+    monitor = make_monitor(site, calibration_file=str(cal_path))
+    monitor.load_calibration_files()
+    deadline = time.monotonic() + WAIT_S
+    while "span-a" not in monitor.import_pending_calibrations():
+        assert time.monotonic() < deadline
+    outcome = monitor.run_view_cycle("span-a")
+    assert outcome.outcome != "device_fault", outcome.fault
+    status = {v.name: v for v in monitor.status().views}
+    ro = status["span-a"].relative_orientation
+    assert ro is not None and ro["accepted"], ro
+    assert ro["inliers"] >= 100 and ro["rms_after_px"] < ro["rms_before_px"]
+    # The stored calibration is untouched; the daemon's is the updated one.
+    with monitor.session_factory() as session:
+        row = calibration_store.get_active_calibration(session, "span-a")
+        assert row is not None
+        stored = calibration_from_dict(row.document)
+    assert np.allclose(stored.right.R, survey.right.R)
+    loaded = monitor._views["span-a"].active
+    assert loaded is not None and not np.allclose(loaded.calibration.right.R, survey.right.R)
+    assert loaded.references["right"].camera is loaded.calibration.right
+    # Switched off, the calibration is used as stored and /status says nothing of it.
+    plain = make_monitor(
+        site, params=dataclasses.replace(FAST, orientation=None), calibration_file=str(cal_path)
+    )
+    assert plain.run_view_cycle("span-a").outcome != "device_fault"
+    assert {v.name: v for v in plain.status().views}["span-a"].relative_orientation is None
 
 
 @pytest.mark.slow

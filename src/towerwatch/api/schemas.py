@@ -359,6 +359,23 @@ class ActiveCalibrationRef(_Out):
         )
 
 
+class RelativeOrientationStatus(_Out):
+    """How the daemon moved the survey calibration onto the reference pair's tie points."""
+
+    accepted: bool
+    reason: str = Field(description="why the survey calibration was kept as stored; empty if not")
+    tie_points: int
+    inliers: int
+    rms_before_px: float | None = Field(
+        description="epipolar distance RMS of the inliers, as surveyed"
+    )
+    rms_after_px: float | None = Field(description="and after the update")
+    prior_chi2: float | None = Field(description="the change's Mahalanobis^2 under the survey")
+    prior_p: float | None
+    max_before_px: float | None
+    sigma_px: float | None = Field(description="the tie points' sigma the update weighed them with")
+
+
 class ViewStatus(_Out):
     """One view: its schedule (null without a daemon), last cycle and active calibration."""
 
@@ -370,6 +387,11 @@ class ViewStatus(_Out):
     pending_flags: int | None
     last_cycle: Cycle | None
     active_calibration: ActiveCalibrationRef | None
+    relative_orientation: RelativeOrientationStatus | None = Field(
+        default=None,
+        description="the loaded calibration's update on its reference pair (null without a "
+        "daemon, before a calibration is loaded, or with the update switched off)",
+    )
 
     @classmethod
     def build(
@@ -405,6 +427,11 @@ class ViewStatus(_Out):
             pending_flags=None if runtime is None else runtime.pending_flags,
             last_cycle=last_cycle,
             active_calibration=active,
+            relative_orientation=(
+                None
+                if runtime is None or runtime.relative_orientation is None
+                else RelativeOrientationStatus(**runtime.relative_orientation)
+            ),
         )
 
 

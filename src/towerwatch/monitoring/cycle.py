@@ -67,6 +67,7 @@ from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.errors import InputError
+from towerwatch.geometry.relative_orientation import RelativeOrientation
 from towerwatch.geometry.survey import SIDES, Side
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.monitoring.measure import (
@@ -79,6 +80,7 @@ from towerwatch.monitoring.measure import (
     run_detectors,
     unmeasured_notes,
 )
+from towerwatch.monitoring.orientation import ReferenceOrientationParams, orient_on_references
 from towerwatch.monitoring.rules import (
     CycleResult,
     DeviceCode,
@@ -203,6 +205,9 @@ class CycleParams:
     match: MatchParams | None = None  # None: vision.epipolar defaults
     # The capture's pre-processing; the runtime sets it per view from [views.preprocess].
     preprocess: Preprocessing = Preprocessing()
+    # The calibration's relative orientation updated on its reference pair when it is loaded
+    # (monitoring.orientation); None: used as stored.
+    orientation: ReferenceOrientationParams | None = ReferenceOrientationParams()
 
     def __post_init__(self) -> None:
         positive = {
@@ -240,6 +245,9 @@ class ActiveCalibration:
     calibration: StereoCalibration
     references: dict[str, ReferenceFrame]
     ptz_poses: dict[str, PTZPosition]
+    # The update of the survey calibration on the reference pair (None: not attempted);
+    # `calibration` is the updated one when it was accepted.
+    orientation: RelativeOrientation | None = None
 
 
 def _pose(d: Any, what: str) -> PTZPosition:
@@ -252,9 +260,9 @@ def _pose(d: Any, what: str) -> PTZPosition:
     return pose
 
 
-def _reference(
+def _reference_image(
     data_dir: Path, rel: str | None, side: Side, cal: StereoCalibration, what: str
-) -> ReferenceFrame:
+) -> NDArray[np.uint8]:
     if not rel:
         raise CalibrationUnusable(f"{what}: no {side} reference frame recorded")
     path = Path(data_dir) / rel
@@ -267,13 +275,19 @@ def _reference(
             f"{what}: {side} reference frame {rel} is {image.shape[1]}x{image.shape[0]}, "
             f"the calibration is for {w}x{h}"
         )
-    return ReferenceFrame(side, cal.camera(side), np.asarray(image, dtype=np.uint8))
+    return np.asarray(image, dtype=np.uint8)
 
 
 def load_active_calibration(
-    session_factory: sessionmaker[Session], view: str, data_dir: Path
+    session_factory: sessionmaker[Session],
+    view: str,
+    data_dir: Path,
+    orientation: ReferenceOrientationParams | None = None,
 ) -> ActiveCalibration | None:
-    """The view's active calibration, ready for cycles; None if none; CalibrationUnusable."""
+    """The view's active calibration, ready for cycles; None if none; CalibrationUnusable.
+
+    With `orientation`, the calibration is updated on its reference pair first
+    (`monitoring.orientation`); a refused update keeps the stored one."""
     with session_factory() as session:
         row = calibration_store.get_active_calibration(session, view)
         if row is None:
@@ -290,10 +304,29 @@ def load_active_calibration(
     ptz: dict[str, PTZPosition] = {
         side: _pose(poses.get(side), f"{what}: {side} PTZ pose") for side in SIDES
     }
-    refs: dict[str, ReferenceFrame] = {
-        side: _reference(data_dir, paths[side], side, cal, what) for side in SIDES
+    images: dict[str, NDArray[np.uint8]] = {
+        side: _reference_image(data_dir, paths[side], side, cal, what) for side in SIDES
     }
-    return ActiveCalibration(cal_id, view, cal, refs, ptz)
+    oriented = None
+    if orientation is not None:
+        oriented = orient_on_references(cal, images, orientation)
+        if oriented.accepted:
+            cal = oriented.calibration
+            logger.info(
+                "%s: relative orientation updated on the reference pair: %d of %d tie points, "
+                "epipolar distance RMS %.2f -> %.2f px",
+                what,
+                oriented.inliers,
+                oriented.tie_points,
+                oriented.rms_before_px,
+                oriented.rms_after_px,
+            )
+        else:
+            logger.warning("%s: survey calibration kept as stored: %s", what, oriented.reason)
+    refs: dict[str, ReferenceFrame] = {
+        side: ReferenceFrame(side, cal.camera(side), images[side]) for side in SIDES
+    }
+    return ActiveCalibration(cal_id, view, cal, refs, ptz, oriented)
 
 
 # ---------------------------------------------------------------- the cycle

@@ -281,6 +281,11 @@ class Monitor:
                 running=state.lock.locked(),
                 next_run=runs.get(name),
                 pending_flags=state.flagged.pending,
+                relative_orientation=(
+                    state.active.orientation.summary()
+                    if state.active is not None and state.active.orientation is not None
+                    else None
+                ),
             )
             for name, state in self._views.items()
         )
@@ -501,7 +506,9 @@ class Monitor:
         if not stale and cached is not None and cached.id == active_id:
             return cached
         try:
-            state.active = load_active_calibration(self.session_factory, name, self.data_dir)
+            state.active = load_active_calibration(
+                self.session_factory, name, self.data_dir, self.params.orientation
+            )
         except CalibrationUnusable as exc:
             state.active, state.stale = None, True  # retried next cycle (files may come back)
             state.calibration_problem = str(exc).removeprefix(f"view {name}: ")

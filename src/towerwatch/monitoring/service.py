@@ -68,6 +68,9 @@ class ViewRuntime:
     running: bool  # a cycle or a reference capture holds the view now
     next_run: datetime | None  # aware UTC; None when not scheduled
     pending_flags: int
+    # The loaded calibration's update on its reference pair (RelativeOrientation.summary());
+    # None while none is loaded or the update is switched off.
+    relative_orientation: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
