@@ -16,12 +16,13 @@ from towerwatch.capture.rtsp_reader import Frame
 from towerwatch.devices.base import PTZPosition
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera, project
+from towerwatch.geometry.relative_orientation import EXTRAS_KEY as ORIENTED_KEY
 from towerwatch.geometry.triangulation import triangulate
 from towerwatch.monitoring.baseline import BaselineDetector, BaselineParams, object_groups
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
-from towerwatch.sim.scene import CameraSpec, Obstacle, Scene, load_scene
+from towerwatch.sim.scene import CameraSpec, Obstacle, Scene, build_dataclass, load_scene
 from towerwatch.vision.epipolar import MatchParams
 
 Array = NDArray[np.float64]
@@ -329,3 +330,78 @@ def test_band_steps_must_rise_within_ten_pixels(steps: tuple[float, ...]) -> Non
     with pytest.raises(ValueError, match="across_steps_px"):
         BaselineParams(across_steps_px=steps)
     assert BaselineParams(across_steps_px=(0.5, 2.0)).across_steps_px == (0.5, 2.0)
+
+
+# The soak's crane (tests/soak/test_soak.py), parked out of view for the references and driven
+# to its nearer place, where a tree 50 m in front hides the middle of its mast.
+SOAK_CRANE = {"kind": "crane", "height_m": 22.0, "width_m": 1.6, "jib_m": 22.0, "azimuth_deg": 60.0}
+SOAK_PARKED, SOAK_NEARER = (-95.0, 250.0, 0.0), (-25.0, 220.0, 0.0)
+
+
+def _soak_scene(demo: Scene, foot: tuple[float, float, float]) -> Scene:
+    crane = build_dataclass(Obstacle, {**SOAK_CRANE, "foot_gcs": list(foot), "name": "crane"})
+    others = tuple(o for o in demo.obstacles if o.kind != "crane")
+    return dataclasses.replace(demo, obstacles=(*others, crane))
+
+
+@pytest.fixture(scope="module")
+def nearer_crane(
+    demo: Scene, home_cams: dict[str, Camera]
+) -> tuple[dict[str, ReferenceFrame], dict[str, Image], list[tuple[Array, Array]]]:
+    parked = Renderer(_soak_scene(demo, SOAK_PARKED))
+    driven = parked.with_scene(_soak_scene(demo, SOAK_NEARER))
+    refs = {
+        s: ReferenceFrame(s, home_cams[s], parked.render(home_cams[s], np.random.default_rng(k)))
+        for k, s in enumerate(SIDES)
+    }
+    crane = next(o for o in _soak_scene(demo, SOAK_NEARER).obstacles if o.name == "crane")
+    return refs, _render(driven, home_cams, 0), _crane_segments(crane)
+
+
+def _oriented(inp: DetectionInput) -> DetectionInput:
+    """The input with its calibration marked as moved onto its reference pair."""
+    cal = dataclasses.replace(inp.calibration, extras={ORIENTED_KEY: {"accepted": True}})
+    return dataclasses.replace(inp, calibration=cal)
+
+
+def test_a_region_top_beside_a_nearer_static_edge_is_not_matched_to_that_edge(
+    nearer_crane: tuple[dict[str, ReferenceFrame], dict[str, Image], list[tuple[Array, Array]]],
+    home_cams: dict[str, Camera],
+) -> None:
+    """Where the mast comes out below the tree, the region's top window holds the tree's edge
+    and matches at the tree's range, 50 m in front of the crane; the reference pair matches
+    that window as well (better), so the match is of the static scene and is refused."""
+    refs, images, segments = nearer_crane
+    inp = _oriented(_input(refs, images, home_cams))
+    unchecked = BaselineDetector(BaselineParams(static_check=False)).detect(inp)
+    checked = BaselineDetector().detect(inp)
+    off = {
+        name: [
+            _distance_to_crane(x, segments)
+            for x in _reconstruct(inp, [c for c in cands if c.uv_right is not None])
+        ]
+        for name, cands in (("unchecked", unchecked), ("checked", checked))
+    }
+    assert max(off["unchecked"]) > 30.0, off  # the tree's edge, measured as an object
+    assert max(off["checked"]) < ON_CRANE_TOLERANCE_M, off
+    assert len(off["checked"]) >= len(off["unchecked"]) - 2  # only the edge's points went
+
+
+def test_an_oriented_calibration_is_not_searched_across_the_band(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> None:
+    """The band makes up for a survey's curves off across the lines; on a calibration moved
+    onto its reference pair it is not tried: the hook block 3 px off stays unmeasured."""
+    K = home_cams["right"].K.copy()
+    K[1, 2] += 3.0
+    right_off = Camera(K, home_cams["right"].dist, home_cams["right"].R, home_cams["right"].t)
+    inp = _input(references, _render(renderers[1], home_cams, 7), home_cams)
+    inp = dataclasses.replace(
+        inp, calibration=StereoCalibration((1920, 1080), home_cams["left"], right_off)
+    )
+    on_line = BaselineDetector(BaselineParams(across_steps_px=())).detect(inp)
+    oriented = BaselineDetector().detect(_oriented(inp))
+    assert {c.uv_left for c in oriented} == {c.uv_left for c in on_line}
+    assert sum(c.unmeasured is not None for c in oriented) >= 1

@@ -9,13 +9,19 @@ The simple detector of the surveillance cycle (the dense-stereo one comes later)
 3. each point is matched into the right image along its epipolar curve within the corridor's
    depth range (`vision.epipolar.match_along_epipolar`, drift-corrected cameras), and the match
    is kept only if it lands inside a (dilated) changed region of the right image: a change seen
-   by one camera only, or a match on static background, is not an object.
+   by one camera only, or a match on static background, is not an object. Nor is a match
+   the reference pair explains at least as well, window for window (`static_check`): a
+   region's top where a crane's mast comes out from behind a nearer tree has the tree's edge
+   in its window, and matches at the tree's range (the soak's nearer crane, 50 m in front).
 
 A region none of whose points matched, where the right image changed on their curves, is
 tried again with the curves moved a little across themselves (`across_steps_px`, each
 match's checks unchanged, the best score kept): a survey calibration fits its markers near the
 ground but its epipolar geometry can be 1-3 px off high in the image and far away, where a
-crane's thin members then lie beside the curve (the soak's crane at 250 m, issue 6).
+crane's thin members then lie beside the curve (the soak's crane at 250 m, issue 6). Not
+when the calibration was moved onto its reference pair (`monitoring.orientation`): its
+curves are then right there, and the moved curves would only let a window slide onto the
+static edge beside the object.
 
 A region with no reliable match is never guessed at. When the right image changed somewhere
 on its top's epipolar curve (within the searched depths), both cameras may be seeing it, so it
@@ -44,6 +50,7 @@ from numpy.typing import NDArray
 
 from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.errors import TriangulationError
+from towerwatch.geometry.relative_orientation import EXTRAS_KEY as ORIENTED_KEY
 from towerwatch.geometry.triangulation import linear_point
 from towerwatch.monitoring.detector import Candidate, DetectionInput
 from towerwatch.vision.change import ChangedRegion, ChangeParams, changed_regions
@@ -53,6 +60,7 @@ from towerwatch.vision.epipolar import (
     match_along_epipolar,
     shifted_across,
 )
+from towerwatch.vision.registration import rotation_homography
 
 logger = logging.getLogger(__name__)
 
@@ -80,6 +88,9 @@ class BaselineParams:
     # off high in the image and far away (a crane's jib at 250 m), where a thin member no
     # longer lies on the curve. Every check of the match still holds.
     across_steps_px: tuple[float, ...] = (0.75, 1.5, 2.25, 3.0)
+    # Refuse a match whose windows' ZNCC in the reference pair (same pixels, mapped to the
+    # reference pose) is at least their ZNCC in the current pair: the static scene explains it.
+    static_check: bool = True
     change: ChangeParams = field(default_factory=ChangeParams)
     match: MatchParams = field(default_factory=MatchParams)
 
@@ -109,6 +120,10 @@ class _Views:
     left_gray: NDArray[np.uint8]
     right_gray: NDArray[np.uint8]
     right_changed: NDArray[np.uint8]
+    # smoothed float gray of the current and reference frames, and each side's homography
+    # from current to reference pixels (None: static_check off)
+    smoothed: dict[str, NDArray[np.float32]] | None = None
+    to_reference: dict[str, NDArray[np.float64]] | None = None
 
 
 def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -117,6 +132,34 @@ def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
     if image.ndim == 3 and image.shape[2] == 1:
         return np.ascontiguousarray(image[..., 0])
     return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+
+
+def _smoothed(gray: NDArray[np.uint8], sigma_px: float) -> NDArray[np.float32]:
+    g = gray.astype(np.float32)
+    if sigma_px > 0:
+        g = np.asarray(cv2.GaussianBlur(g, (0, 0), sigma_px), dtype=np.float32)
+    return g
+
+
+def _zncc_at(
+    a: NDArray[np.float32],
+    b: NDArray[np.float32],
+    uv_a: tuple[float, float],
+    uv_b: tuple[float, float],
+    window_px: int,
+) -> float:
+    """ZNCC of the window_px windows of a at uv_a and b at uv_b (subpixel); nan if flat."""
+    wa = cv2.getRectSubPix(a, (window_px, window_px), uv_a).astype(np.float64)
+    wb = cv2.getRectSubPix(b, (window_px, window_px), uv_b).astype(np.float64)
+    wa -= wa.mean()
+    wb -= wb.mean()
+    den = float(np.sqrt(np.sum(wa * wa) * np.sum(wb * wb)))
+    return float(np.sum(wa * wb) / den) if den > 1e-9 else float("nan")
+
+
+def _mapped(H: NDArray[np.float64], uv: tuple[float, float]) -> tuple[float, float]:
+    x = H @ np.array([uv[0], uv[1], 1.0])
+    return float(x[0] / x[2]), float(x[1] / x[2])
 
 
 def _near_change(changed: NDArray[np.uint8], uv: tuple[float, float], radius_px: int) -> bool:
@@ -278,7 +321,30 @@ class BaselineDetector:
         for region in right_regions:
             right_changed = np.asarray(cv2.max(right_changed, region.mask), dtype=np.uint8)
         left_gray = _gray(inp.pair.left.image)
-        views = _Views(inp, left_gray, _gray(inp.pair.right.image), right_changed)
+        right_gray = _gray(inp.pair.right.image)
+        smoothed, to_reference = None, None
+        if p.static_check:
+            sigma = p.match.presmooth_px
+            smoothed = {
+                "left": _smoothed(left_gray, sigma),
+                "right": _smoothed(right_gray, sigma),
+                "ref_left": _smoothed(_gray(inp.references["left"].image), sigma),
+                "ref_right": _smoothed(_gray(inp.references["right"].image), sigma),
+            }
+            to_reference = {
+                side: np.asarray(
+                    np.linalg.inv(
+                        rotation_homography(inp.references[side].camera.K, inp.R_delta[side])
+                    ),
+                    dtype=np.float64,
+                )
+                for side in ("left", "right")
+            }
+        views = _Views(inp, left_gray, right_gray, right_changed, smoothed, to_reference)
+        # The band makes up for a survey's curves off across the lines; a calibration moved
+        # onto its reference pair's tie points is within 0.3 px there, and the band would
+        # only let a window slide onto what it should not match.
+        band = bool(p.across_steps_px) and ORIENTED_KEY not in inp.calibration.extras
         depths = self.depth_range_m(inp)
         cal = inp.calibration
         found: dict[int, list[tuple[Candidate, float]]] = {}  # region: (candidate, range m)
@@ -291,10 +357,11 @@ class BaselineDetector:
             tried = [self._match(views, uv, why) for uv in points]
             matched = [hit for hit, _ in tried]
             if not any(matched) and self._seen_right(region, right_changed, inp, depths):
-                matched = [
-                    self._match_band(views, uv, score, why)
-                    for uv, (_, score) in zip(points, tried, strict=True)
-                ]
+                if band:
+                    matched = [
+                        self._match_band(views, uv, score, why)
+                        for uv, (_, score) in zip(points, tried, strict=True)
+                    ]
                 if not any(matched):
                     unmatched.append(_unmatched(region, len(points), why))
             for key, n in why.items():
@@ -342,6 +409,8 @@ class BaselineDetector:
             views.right_changed, m.uv_right, self.params.right_dilate_px
         ):
             key = "outside right change"
+        elif m.uv_right is not None and self._static(views, uv, m.uv_right):
+            key = "the reference pair matches there as well"
         elif m.uv_right is not None:
             try:
                 X = linear_point(cal, uv, m.uv_right)
@@ -359,6 +428,25 @@ class BaselineDetector:
                 return (cand, X), m.score
         why[key] = why.get(key, 0) + 1
         return None, m.score
+
+    def _static(
+        self, views: _Views, uv_left: tuple[float, float], uv_right: tuple[float, float]
+    ) -> bool:
+        """Whether the reference pair's windows at the match (mapped to the reference pose)
+        agree at least as well as the current pair's: the match is of the static scene."""
+        if views.smoothed is None or views.to_reference is None:
+            return False
+        n = self.params.match.window_px
+        g = views.smoothed
+        now = _zncc_at(g["left"], g["right"], uv_left, uv_right, n)
+        then = _zncc_at(
+            g["ref_left"],
+            g["ref_right"],
+            _mapped(views.to_reference["left"], uv_left),
+            _mapped(views.to_reference["right"], uv_right),
+            n,
+        )
+        return bool(np.isfinite(now) and np.isfinite(then) and then >= now)
 
     def _match_band(
         self,
