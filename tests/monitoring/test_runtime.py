@@ -413,8 +413,8 @@ def test_the_loaded_calibration_is_oriented_on_its_reference_pair(
         site.pair.cameras[side].ptz.goto_preset("1")
     cal_path = _calibration_file(site, tmp_path / "span.json")
     survey = calibration_from_dict(json.loads(cal_path.read_text()))
-    oriented = dataclasses.replace(FAST, orientation=ReferenceOrientationParams())
-    monitor = make_monitor(site, params=oriented, calibration_file=str(cal_path))
+    assert FAST.orientation == ReferenceOrientationParams()  # on by default
+    monitor = make_monitor(site, calibration_file=str(cal_path))
     monitor.load_calibration_files()
     deadline = time.monotonic() + WAIT_S
     while "span-a" not in monitor.import_pending_calibrations():
@@ -435,8 +435,9 @@ def test_the_loaded_calibration_is_oriented_on_its_reference_pair(
     assert loaded is not None and not np.allclose(loaded.calibration.right.R, survey.right.R)
     assert loaded.references["right"].camera is loaded.calibration.right
     # Switched off, the calibration is used as stored and /status says nothing of it.
-    assert FAST.orientation is None  # the default
-    plain = make_monitor(site, calibration_file=str(cal_path))
+    plain = make_monitor(
+        site, params=dataclasses.replace(FAST, orientation=None), calibration_file=str(cal_path)
+    )
     assert plain.run_view_cycle("span-a").outcome != "device_fault"
     assert {v.name: v for v in plain.status().views}["span-a"].relative_orientation is None
 

@@ -206,10 +206,8 @@ class CycleParams:
     # The capture's pre-processing; the runtime sets it per view from [views.preprocess].
     preprocess: Preprocessing = Preprocessing()
     # The calibration's relative orientation updated on its reference pair when it is loaded
-    # (monitoring.orientation); None: used as stored. Off by default for now: with it on,
-    # the soak's baseline detector measures a mismatch of the crane's lower mast (matched
-    # beside itself) as an object of its own, which the survey's curves used to refuse.
-    orientation: ReferenceOrientationParams | None = None
+    # (monitoring.orientation); None: used as stored.
+    orientation: ReferenceOrientationParams | None = ReferenceOrientationParams()
 
     def __post_init__(self) -> None:
         positive = {
