@@ -2,7 +2,7 @@
 and how far after moving it onto the tie points of a reference pair.
 
     .venv/bin/python benchmarks/run_epipolar_error.py [--seeds 2027,1,4] [--sigma-px 0.3]
-        [--summary-seeds 100-119]
+        [--summary-seeds 100-119] [--landing-sigma-deg 0.05]
 
 The demo scene's pole survey is clicked with `sigma_px` of noise in the true cameras
 (`tests/monitoring/cycle_fixtures.survey_from`, as the soak calibrates) and calibrated by
@@ -16,6 +16,9 @@ points found (`vision.tiepoints`) and the calibration moved onto them
 (`geometry.relative_orientation`); each cell gives the offset before -> after. The
 triangulation error of true pixel pairs (scene points on the left grid, projected by the
 true cameras) shows what the update does along the lines, where the tie points are blind.
+`--landing-sigma-deg` turns both domes about their centres (seeded, per axis) between the
+survey and the reference frames, as a preset recall does: the truth is then the landed pose.
+
 `--summary-seeds` adds one row per further seed (a range or a list) and the medians over
 them, so that one seed's luck does not stand for the method. Prints a Markdown section.
 """
@@ -37,7 +40,7 @@ from cycle_fixtures import survey_from  # noqa: E402
 from machine import machine  # noqa: E402
 
 from towerwatch.geometry.calibrate import calibrate_survey  # noqa: E402
-from towerwatch.geometry.calibration import StereoCalibration  # noqa: E402
+from towerwatch.geometry.calibration import StereoCalibration, rotation_from_vector  # noqa: E402
 from towerwatch.geometry.camera import Camera, normalized_from_pixels, project  # noqa: E402
 from towerwatch.geometry.relative_orientation import refine_relative_orientation  # noqa: E402
 from towerwatch.geometry.triangulation import linear_point  # noqa: E402
@@ -115,8 +118,15 @@ def _worst(true: dict[str, Camera], cal: StereoCalibration) -> tuple[float, floa
     return max(max(r) for r in rows), max(max(r[2:]) for r in rows)
 
 
+def landed(cam: Camera, rng: np.random.Generator, sigma_deg: float) -> Camera:
+    """The camera turned about its centre by a random rotation, sigma_deg per axis."""
+    R = rotation_from_vector(np.radians(rng.normal(0.0, sigma_deg, 3))) @ cam.R
+    return cam.with_pose(R, -R @ cam.center_gcs)
+
+
 def summary_rows(
     scene: Scene,
+    surveyed: dict[str, Camera],
     true: dict[str, Camera],
     frames: dict[str, np.ndarray],
     seeds: list[int],
@@ -130,7 +140,7 @@ def summary_rows(
     ]
     cols: list[list[float]] = [[] for _ in range(8)]
     for seed in seeds:
-        cal = calibrate_survey(survey_from(scene, true, np.random.default_rng(seed), sigma_px))
+        cal = calibrate_survey(survey_from(scene, surveyed, np.random.default_rng(seed), sigma_px))
         ties = find_tie_points(frames["left"], frames["right"], cal.left, cal.right)
         ro = refine_relative_orientation(cal, ties.uv_left, ties.uv_right)
         vals = []
@@ -164,6 +174,12 @@ def main() -> int:
     ap.add_argument("--seeds", default="2027,1,4", help="survey click-noise seeds")
     ap.add_argument("--sigma-px", type=float, default=0.3, help="click noise, px (1-sigma)")
     ap.add_argument("--summary-seeds", default="", help="more seeds, one row each: A-B or a,b")
+    ap.add_argument(
+        "--landing-sigma-deg",
+        type=float,
+        default=0.0,
+        help="preset recall between survey and references",
+    )
     args = ap.parse_args()
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
@@ -174,17 +190,31 @@ def main() -> int:
             f"{args.summary_seeds!r}"
         )
     scene = load_scene("demo")
-    true = {
+    surveyed = {
         s: camera_at(getattr(scene, s), preset_position(getattr(scene, s)))
         for s in ("left", "right")
     }
+    turn = np.random.default_rng(99)
+    true = {s: landed(c, turn, args.landing_sigma_deg) for s, c in surveyed.items()}
+    command = f"--seeds {args.seeds} --sigma-px {args.sigma_px:g}"
+    if args.summary_seeds:
+        command += f" --summary-seeds {args.summary_seeds}"
+    if args.landing_sigma_deg:
+        command += f" --landing-sigma-deg {args.landing_sigma_deg:g}"
+    moved = (
+        f" Between the survey and the reference frames both domes turned about their centres "
+        f"by N(0, {args.landing_sigma_deg:g} deg) per axis, as a preset recall does; the truth is "
+        "the landed pose."
+        if args.landing_sigma_deg
+        else ""
+    )
     out = [
-        "## Survey calibration: epipolar offset across the lines (issue 6)",
+        "## Survey calibration: epipolar offset across the lines, and its update on the "
+        "reference pair (issues 5 and 6)",
         "",
-        f"Machine: {machine()}. `benchmarks/run_epipolar_error.py --seeds {args.seeds} "
-        f"--sigma-px {args.sigma_px:g}`: the demo survey clicked with {args.sigma_px:g} px "
-        "noise, calibrated by resection; px across the calibrated curve of each left pixel, "
-        "per depth (left camera z).",
+        f"Machine: {machine()}. `benchmarks/run_epipolar_error.py {command}`: the demo survey "
+        f"clicked with {args.sigma_px:g} px noise, calibrated by resection; px across the "
+        f"calibrated curve of each left pixel, per depth (left camera z).{moved}",
         "",
     ]
     renderer = Renderer(clear(scene))
@@ -193,7 +223,9 @@ def main() -> int:
         for k, s in enumerate(("left", "right"))
     }
     for seed in seeds:
-        cal = calibrate_survey(survey_from(scene, true, np.random.default_rng(seed), args.sigma_px))
+        cal = calibrate_survey(
+            survey_from(scene, surveyed, np.random.default_rng(seed), args.sigma_px)
+        )
         rms = max(v for v in cal.rms_px().values() if v is not None)
         t0 = time.perf_counter()
         ties = find_tie_points(frames["left"], frames["right"], cal.left, cal.right)
@@ -246,7 +278,7 @@ def main() -> int:
         out += [
             f"Seeds {args.summary_seeds}, one row each, survey -> updated:",
             "",
-            *summary_rows(scene, true, frames, summary_seeds, args.sigma_px),
+            *summary_rows(scene, surveyed, true, frames, summary_seeds, args.sigma_px),
             "",
         ]
     print("\n".join(out))
