@@ -70,7 +70,9 @@ def main() -> None:
     event.listen(engine, "connect", soak._short_busy_timeout)
     try:
         rig.calibrate(seed=args.seed)
-        monitor = soak._monitor(rig, sim.ends, work / "state", make_session_factory(engine))
+        monitor = soak._monitor(
+            rig, sim.ends, work / "state", make_session_factory(engine), soak.PARAMS
+        )
         for _ in range(2):
             cycle(monitor, "warm-up")
         for _ in range(args.reps):
