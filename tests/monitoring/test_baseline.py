@@ -291,6 +291,20 @@ def test_regions_of_one_object_share_a_group_and_one_in_front_does_not() -> None
         BaselineParams(merge_range_fraction=1.0)
 
 
+def _off_across(
+    renderers: tuple[Renderer, Renderer],
+    home_cams: dict[str, Camera],
+    references: dict[str, ReferenceFrame],
+) -> DetectionInput:
+    """The crane's frames with the right principal point 3 px off across the lines."""
+    K = home_cams["right"].K.copy()
+    K[1, 2] += 3.0
+    right_off = Camera(K, home_cams["right"].dist, home_cams["right"].R, home_cams["right"].t)
+    inp = _input(references, _render(renderers[1], home_cams, 7), home_cams)
+    cal = StereoCalibration((1920, 1080), home_cams["left"], right_off)
+    return dataclasses.replace(inp, calibration=cal)
+
+
 def test_a_calibration_off_across_its_epipolar_lines_is_matched_across_the_band(
     renderers: tuple[Renderer, Renderer],
     home_cams: dict[str, Camera],
@@ -300,13 +314,7 @@ def test_a_calibration_off_across_its_epipolar_lines_is_matched_across_the_band(
     lines, as a survey calibration can be high in the image and far away: on the calibrated
     curves the hook block no longer matches and goes unmeasured; with the curves moved
     across the band it is measured, and every measured point lies on the crane."""
-    K = home_cams["right"].K.copy()
-    K[1, 2] += 3.0
-    right_off = Camera(K, home_cams["right"].dist, home_cams["right"].R, home_cams["right"].t)
-    inp = _input(references, _render(renderers[1], home_cams, 7), home_cams)
-    inp = dataclasses.replace(
-        inp, calibration=StereoCalibration((1920, 1080), home_cams["left"], right_off)
-    )
+    inp = _off_across(renderers, home_cams, references)
     on_line = BaselineDetector(BaselineParams(across_steps_px=())).detect(inp)
     banded = BaselineDetector().detect(inp)
     n_unmeasured = [sum(c.unmeasured is not None for c in cs) for cs in (on_line, banded)]
@@ -394,13 +402,7 @@ def test_an_oriented_calibration_is_not_searched_across_the_band(
 ) -> None:
     """The band makes up for a survey's curves off across the lines; on a calibration moved
     onto its reference pair it is not tried: the hook block 3 px off stays unmeasured."""
-    K = home_cams["right"].K.copy()
-    K[1, 2] += 3.0
-    right_off = Camera(K, home_cams["right"].dist, home_cams["right"].R, home_cams["right"].t)
-    inp = _input(references, _render(renderers[1], home_cams, 7), home_cams)
-    inp = dataclasses.replace(
-        inp, calibration=StereoCalibration((1920, 1080), home_cams["left"], right_off)
-    )
+    inp = _off_across(renderers, home_cams, references)
     on_line = BaselineDetector(BaselineParams(across_steps_px=())).detect(inp)
     oriented = BaselineDetector().detect(_oriented(inp))
     assert {c.uv_left for c in oriented} == {c.uv_left for c in on_line}

@@ -248,6 +248,19 @@ class BaselineDetector:
 
     def __init__(self, params: BaselineParams | None = None) -> None:
         self.params = params if params is not None else BaselineParams()
+        # per side: the reference image last smoothed for static_check, and its smoothing
+        # (the references stay the same from cycle to cycle)
+        self._ref_smoothed: dict[str, tuple[NDArray[np.uint8], NDArray[np.float32]]] = {}
+
+    def _reference_smoothed(
+        self, inp: DetectionInput, side: str, sigma_px: float
+    ) -> NDArray[np.float32]:
+        image = inp.references[side].image
+        cached = self._ref_smoothed.get(side)
+        if cached is None or cached[0] is not image:
+            cached = (image, _smoothed(_gray(image), sigma_px))
+            self._ref_smoothed[side] = cached
+        return cached[1]
 
     def depth_range_m(self, inp: DetectionInput) -> tuple[float, float]:
         """The depths (m, left camera z) searched: the corridor widened by depth_margin."""
@@ -328,8 +341,8 @@ class BaselineDetector:
             smoothed = {
                 "left": _smoothed(left_gray, sigma),
                 "right": _smoothed(right_gray, sigma),
-                "ref_left": _smoothed(_gray(inp.references["left"].image), sigma),
-                "ref_right": _smoothed(_gray(inp.references["right"].image), sigma),
+                "ref_left": self._reference_smoothed(inp, "left", sigma),
+                "ref_right": self._reference_smoothed(inp, "right", sigma),
             }
             to_reference = {
                 side: np.asarray(
