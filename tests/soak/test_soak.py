@@ -75,6 +75,7 @@ import errno
 import gc
 import json
 import logging
+import mmap
 import os
 import re
 import signal
@@ -1230,17 +1231,22 @@ if __name__ == "__main__":
 
 
 def test_resident_memory_by_mapping_adds_up_and_sees_an_anonymous_block() -> None:
-    """The classes sum to the process's RSS, and 64 MB of touched pages show as malloc's:
-    under "anon" when malloc maps the block on its own, under "[heap]" when the main arena
-    had that much free already (after the soak in the same process, it has)."""
+    """The classes sum to the process's RSS, and 64 MB of touched private anonymous pages
+    (what malloc maps for a large block) show under "anon". The block is mapped here, not
+    malloc'd: malloc may serve it from free pages its arena already holds resident, and then
+    nothing grows (a run saw 49.8 of 64 MB)."""
     before = resident_by_mapping()
     rss_kb = int(_status()["VmRSS"].split()[0])
     assert abs(sum(before.values()) - rss_kb) < 0.05 * rss_kb, (sum(before.values()), rss_kb)
-    block = np.ones(64 * 1024 * 1024, dtype=np.uint8)  # touched: resident
+    size = 64 * 1024 * 1024
+    region = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE)  # fresh pages, none resident yet
+    block = np.frombuffer(region, dtype=np.uint8)
+    block[:] = 1  # touched: resident
     after = resident_by_mapping()
     grown = {k: after.get(k, 0) - before.get(k, 0) for k in after.keys() | before.keys()}
-    malloc_classes = {f"{MAP_PREFIX}anon", f"{MAP_PREFIX}[heap]"}
-    assert sum(grown.get(k, 0) for k in malloc_classes) > 60 * 1024, grown
+    assert grown.get(f"{MAP_PREFIX}anon", 0) > 60 * 1024, grown
+    malloc_classes = {f"{MAP_PREFIX}anon", f"{MAP_PREFIX}[heap]"}  # [heap]: smaps' own text
     libraries = {k: v for k, v in grown.items() if k not in malloc_classes}
     assert all(v < 4 * 1024 for v in libraries.values()), libraries
     del block
+    region.close()
