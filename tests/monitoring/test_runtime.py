@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 from cycle_fixtures import READER_OPTIONS
@@ -46,6 +47,7 @@ from towerwatch.storage import calibrations as calibration_store
 from towerwatch.storage.engine import make_engine, make_session_factory
 from towerwatch.storage.migrate import upgrade
 from towerwatch.storage.models import Alarm, Cycle
+from towerwatch.vision.registration import rotation_angle_deg
 
 PASSWORD = "Runtime-S3cret-pw"
 VIEWS = ("span-a", "span-b")
@@ -440,6 +442,80 @@ def test_the_loaded_calibration_is_oriented_on_its_reference_pair(
     )
     assert plain.run_view_cycle("span-a").outcome != "device_fault"
     assert {v.name: v for v in plain.status().views}["span-a"].relative_orientation is None
+
+
+@pytest.mark.slow
+def test_an_imported_calibration_is_turned_onto_the_landing_its_survey_frames_show(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    """Surveyed at the presets exactly, imported after a recall that lands 0.03-0.06 deg off
+    (the preset drift fault, no random part): the stored cameras are turned as the heads did."""
+    heads = {side: site.pair.cameras[side] for side in SIDES}
+    sigmas = {side: heads[side].ptz._sigma for side in SIDES}
+    drift = {"left": (-0.04, 0.03), "right": (0.06, -0.03)}  # pan, tilt, deg
+    try:
+        for side in SIDES:
+            heads[side].ptz._sigma = 0.0
+            heads[side].ptz.goto_preset("1")
+        time.sleep(max(heads[side].ptz.settle_time_s() for side in SIDES) + 0.05)
+        surveyed = {side: camera_at(heads[side].spec, heads[side].ptz.position()) for side in SIDES}
+        cal_path = _calibration_file(site, tmp_path / "span.json")
+        document = json.loads(cal_path.read_text())
+        for side in SIDES:
+            assert cv2.imwrite(str(tmp_path / f"survey-{side}.png"), heads[side].frame())
+        document["survey_frames"] = {side: f"survey-{side}.png" for side in SIDES}
+        write_json_atomic(cal_path, document)
+        for side in SIDES:
+            _faults(site, side, preset_drift_deg=drift[side])
+        monitor = make_monitor(site, calibration_file=str(cal_path))
+        monitor.load_calibration_files()
+        deadline = time.monotonic() + WAIT_S
+        while "span-a" not in monitor.import_pending_calibrations():
+            assert time.monotonic() < deadline, monitor.status().extra
+        landed = {side: camera_at(heads[side].spec, heads[side].ptz.position()) for side in SIDES}
+    finally:
+        for side in SIDES:
+            heads[side].ptz._sigma = sigmas[side]
+            _faults(site, side, preset_drift_deg=(0.0, 0.0))
+    survey = calibration_from_dict(document)
+    with monitor.session_factory() as session:
+        row = calibration_store.get_active_calibration(session, "span-a")
+        assert row is not None
+        stored = calibration_from_dict(row.document)
+        record = row.document["extras"]["landing"]
+    assert record["accepted"], record
+    for side in SIDES:
+        true_turn = landed[side].R @ surveyed[side].R.T
+        applied = stored.camera(side).R @ survey.camera(side).R.T
+        assert rotation_angle_deg(true_turn) > 0.03, side
+        assert rotation_angle_deg(applied.T @ true_turn) < 0.003, (side, record[side])
+    assert row.document["survey_frames"] == document["survey_frames"]
+    assert monitor.run_view_cycle("span-a").outcome != "device_fault"
+
+
+@pytest.mark.slow
+def test_an_unrelated_survey_frame_stops_the_import_and_says_why(
+    site: Site, make_monitor: Callable[..., Monitor], tmp_path: Path
+) -> None:
+    cal_path = _calibration_file(site, tmp_path / "span.json")
+    document = json.loads(cal_path.read_text())
+    frame = np.zeros((1080, 1920, 3), np.uint8)
+    cv2.putText(frame, "another view", (300, 600), cv2.FONT_HERSHEY_SIMPLEX, 8, (255, 255, 255), 20)
+    for side in SIDES:
+        assert cv2.imwrite(str(tmp_path / f"survey-{side}.png"), frame)
+    document["survey_frames"] = {side: f"survey-{side}.png" for side in SIDES}
+    write_json_atomic(cal_path, document)
+    monitor = make_monitor(site, calibration_file=str(cal_path))
+    assert monitor.load_calibration_files() == list(VIEWS)
+    assert monitor.import_pending_calibrations() == {}
+    problem = monitor.status().extra["calibration_problems"]["span-a"]
+    assert "not imported: the domes' turn since its survey cannot be measured" in problem
+    assert "left survey frame" in problem
+    with monitor.session_factory() as session:
+        assert calibration_store.get_active_calibration(session, "span-a") is None
+    outcome = monitor.run_view_cycle("span-a")  # retried, refused again: nothing measured
+    assert outcome.outcome == "device_fault" and outcome.fault is not None
+    assert "turn since its survey cannot be measured" in outcome.fault
 
 
 @pytest.mark.slow

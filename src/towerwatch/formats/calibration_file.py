@@ -18,6 +18,9 @@ from towerwatch.geometry.camera import Camera
 from towerwatch.geometry.errors import InputError
 
 CALIBRATION_FORMAT = "towerwatch.calibration/1"
+# Optional: {"left": path, "right": path}, the images the survey's pixels were found in,
+# relative to the calibration file (monitoring.landing turns an import onto the landing).
+SURVEY_FRAMES_KEY = "survey_frames"
 
 
 def _camera_to_dict(cam: Camera, fit: CameraFit | None) -> dict[str, Any]:

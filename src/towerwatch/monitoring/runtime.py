@@ -30,6 +30,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -57,6 +58,7 @@ from towerwatch.monitoring.cycle import (
     run_cycle,
 )
 from towerwatch.monitoring.detector import Candidate, Detector, FlaggedPoints
+from towerwatch.monitoring.landing import correct_landing, landed_document, read_survey_frames
 from towerwatch.monitoring.rules import DEFAULT_DEVICE_SEVERITY
 from towerwatch.monitoring.service import (
     CameraHealth,
@@ -105,11 +107,12 @@ class _CameraCheck:
 
 @dataclass(frozen=True, eq=False)
 class CalibrationFile:
-    """A view's configured calibration file, parsed."""
+    """A view's configured calibration file, parsed, with the survey frames it names."""
 
     path: Path
     document: dict[str, Any]
     calibration: StereoCalibration
+    survey_frames: dict[str, NDArray[np.uint8]] | None = None  # monitoring.landing
 
 
 def read_calibration_file(path: Path) -> CalibrationFile:
@@ -119,7 +122,8 @@ def read_calibration_file(path: Path) -> CalibrationFile:
         calibration = calibration_from_dict(document)
     except InputError as exc:
         raise InputError(f"calibration file {path}: {exc}") from None
-    return CalibrationFile(Path(path), document, calibration)
+    frames = read_survey_frames(Path(path), document, calibration.image_size)
+    return CalibrationFile(Path(path), document, calibration, frames)
 
 
 @dataclass(eq=False)
@@ -134,6 +138,7 @@ class _ViewState:
     stale: bool = True  # reload the active calibration before the next cycle
     calibration_problem: str | None = None  # why the active calibration cannot be used
     calibration_file: CalibrationFile | None = None  # to import while none is active
+    import_problem: str | None = None  # why the calibration file could not be imported
 
 
 def _pose_dict(p: PTZPosition) -> dict[str, float]:
@@ -499,7 +504,7 @@ class Monitor:
         name = state.config.name
         active_id = self._active_calibration_id(name)
         if active_id is None:
-            state.active, state.calibration_problem = None, None
+            state.active, state.calibration_problem = None, state.import_problem
             return None
         cached = state.active
         stale, state.stale = state.stale, False  # a change notified during the load re-arms it
@@ -559,8 +564,32 @@ class Monitor:
                 self._scrub(str(exc)),
             )
             return None
+        document = cal_file.document
+        if cal_file.survey_frames is not None:
+            landing = correct_landing(
+                cal_file.calibration,
+                cal_file.survey_frames,
+                capture.images,
+                self.params.registration,
+            )
+            if not landing.accepted:
+                state.import_problem = state.calibration_problem = (
+                    f"calibration file {cal_file.path} not imported: the domes' turn since its "
+                    f"survey cannot be measured ({landing.reason})"
+                )
+                logger.warning("view %s: %s", name, state.import_problem)
+                return None
+            document = landed_document(document, landing)
+            logger.info(
+                "view %s: calibration file %s turned onto the presets' landing: %s",
+                name,
+                cal_file.path,
+                ", ".join(
+                    f"{side} {r.angle_deg:.4f} deg" for side, r in landing.registrations.items()
+                ),
+            )
         try:
-            cal_id = self._store_import(name, cal_file, capture)
+            cal_id = self._store_import(name, cal_file, document, capture)
         except (OSError, CaptureFailed) as exc:  # rolled back: nothing is active
             logger.error(
                 "view %s: calibration file %s not imported, reference frames not written: %s",
@@ -569,19 +598,26 @@ class Monitor:
                 exc,
             )
             return None
-        state.stale = True
+        state.stale, state.import_problem = True, None
         logger.info("view %s: calibration file %s imported as %d", name, cal_file.path, cal_id)
         return cal_id
 
-    def _store_import(self, name: str, cal_file: CalibrationFile, capture: ReferenceCapture) -> int:
-        """Store, write the reference frames, activate, in one transaction; the new id."""
+    def _store_import(
+        self,
+        name: str,
+        cal_file: CalibrationFile,
+        document: dict[str, Any],
+        capture: ReferenceCapture,
+    ) -> int:
+        """Store `document` (the file's, landing-corrected when it names survey frames), write
+        the reference frames, activate, in one transaction; the new id."""
         now = datetime.now(UTC)
         rms = [v for v in cal_file.calibration.rms_px().values() if v is not None]
         with self.session_factory.begin() as session:
             row = calibration_store.add_calibration(
                 session,
                 name,
-                cal_file.document,
+                document,
                 cal_file.calibration.method or "file",
                 max(rms) if rms else None,
                 "config",
