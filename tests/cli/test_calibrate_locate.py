@@ -125,6 +125,37 @@ def test_calibrate_names_a_misclicked_marker(tmp_path: Path, survey_doc: dict) -
     assert "P34.2" in json.loads(out)["outliers"]
 
 
+def test_calibrate_names_the_surveys_images_as_its_survey_frames(
+    tmp_path: Path, survey_doc: dict
+) -> None:
+    (tmp_path / "shots").mkdir()
+    for side in ("left", "right"):
+        (tmp_path / "shots" / f"{side}.png").write_bytes(b"png")
+    doc = {**survey_doc, "images": {"left": "shots/left.png", "right": "shots/right.png"}}
+    survey_path = write(tmp_path / "survey.json", doc)
+    (tmp_path / "out").mkdir()
+    cal_path = tmp_path / "out" / "cal.json"
+    code, out, err = run(["calibrate", str(survey_path), "-o", str(cal_path)])
+    assert code == 0, err
+    expected = {"left": "../shots/left.png", "right": "../shots/right.png"}
+    assert json.loads(cal_path.read_text())["survey_frames"] == expected
+    assert json.loads(out)["survey_frames"] == expected
+    # An image that is not there: calibrated all the same, and said so on stderr.
+    (tmp_path / "shots" / "right.png").unlink()
+    code, out, err = run(["calibrate", str(survey_path), "-o", str(cal_path)])
+    assert code == 0 and json.loads(out)["survey_frames"] is None
+    assert "survey_frames" not in json.loads(cal_path.read_text())
+    assert "right image" in one_line(err) and "keeps the landing's error" in err
+
+
+def test_calibrate_refuses_malformed_survey_images(tmp_path: Path, survey_doc: dict) -> None:
+    survey_path = write(tmp_path / "survey.json", {**survey_doc, "images": {"left": "a.png"}})
+    code, out, err = run(["calibrate", str(survey_path), "-o", str(tmp_path / "cal.json")])
+    assert code == 2 and out == ""
+    assert "survey.images: expected a left and a right image path" in one_line(err)
+    assert not (tmp_path / "cal.json").exists()
+
+
 def test_calibrate_with_regulation_records_the_trace(tmp_path: Path, survey_doc: dict) -> None:
     code, out, err = run(
         [

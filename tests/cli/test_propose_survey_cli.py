@@ -18,11 +18,16 @@ import pytest
 
 from towerwatch import cli
 from towerwatch.commands import calibrate, propose_survey
-from towerwatch.formats.calibration_file import calibration_from_dict, calibration_to_dict
-from towerwatch.formats.survey_file import survey_from_dict
+from towerwatch.formats.calibration_file import (
+    SURVEY_FRAMES_KEY,
+    calibration_from_dict,
+    calibration_to_dict,
+)
+from towerwatch.formats.survey_file import SURVEY_IMAGES_KEY, survey_from_dict
 from towerwatch.geometry.calibration import StereoCalibration, rotation_from_vector
 from towerwatch.geometry.camera import Camera, project
 from towerwatch.geometry.errors import InputError
+from towerwatch.monitoring.landing import read_survey_frames
 from towerwatch.sim.observe import pole_markers, true_cameras
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import load_scene
@@ -102,6 +107,7 @@ def test_summary_and_survey_file(proposed: tuple[dict[str, Any], Path]):
         assert set(u) == {"id", "side", "reason"} and u["reason"]
     doc = json.loads(output.read_text())
     assert doc["unresolved"] == summary["unresolved"]
+    assert doc[SURVEY_IMAGES_KEY] == {"left": "left.png", "right": "right.png"}  # beside it
     survey = survey_from_dict(doc)
     assert len(survey.seen("left")) == summary["found"]["left"]
     assert not list(output.parent.glob(".survey.json.*"))  # no temporary file left behind
@@ -118,7 +124,8 @@ def test_pixels_match_the_truth(proposed: tuple[dict[str, Any], Path]):
 
 def test_proposed_survey_calibrates(proposed: tuple[dict[str, Any], Path]):
     output = proposed[1]
-    cal_path = output.parent / "cal.json"
+    (output.parent / "cal").mkdir(exist_ok=True)
+    cal_path = output.parent / "cal" / "cal.json"  # not beside the images: paths re-expressed
     args = argparse.Namespace(
         survey=str(output),
         output=str(cal_path),
@@ -135,6 +142,19 @@ def test_proposed_survey_calibrates(proposed: tuple[dict[str, Any], Path]):
         assert abs(cal.camera(side).focal_px - cam.focal_px) < 5.0
         # the demo poles span only 10 m in depth: the centre is weakest along the view
         assert np.linalg.norm(cal.camera(side).center_gcs - cam.center_gcs) < 0.1
+    # The images the markers were found in become the calibration's survey frames.
+    document = json.loads(cal_path.read_text())
+    assert (
+        document[SURVEY_FRAMES_KEY]
+        == summary[SURVEY_FRAMES_KEY]
+        == {
+            "left": "../left.png",
+            "right": "../right.png",
+        }
+    )
+    frames = read_survey_frames(cal_path, document, cal.image_size)
+    assert frames is not None
+    assert np.array_equal(frames["left"], cv2.imread(str(output.parent / "left.png")))
 
 
 def test_survey_file_without_pixels_is_accepted(files: dict[str, Path], tmp_path: Path):

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import os
+import sys
+from pathlib import Path
 from typing import Any
 
 from towerwatch.fileio import read_json, write_json_atomic
-from towerwatch.formats.calibration_file import calibration_to_dict
-from towerwatch.formats.survey_file import survey_from_dict
+from towerwatch.formats.calibration_file import SURVEY_FRAMES_KEY, calibration_to_dict
+from towerwatch.formats.survey_file import SURVEY_IMAGES_KEY, survey_from_dict
 from towerwatch.geometry.calibrate import METHODS, CalibrateOptions, calibrate_survey
 from towerwatch.geometry.calibration import StereoCalibration
+from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.resection import ResectionOptions
 
 
@@ -71,9 +75,33 @@ def summary(cal: StereoCalibration) -> dict[str, Any]:
     return out
 
 
+def survey_frames(
+    document: dict[str, Any], survey_path: Path, output: Path
+) -> tuple[dict[str, str] | None, str | None]:
+    """The survey's images as the calibration file names them (relative to `output`), or
+    None and why not: none named, or a named image is not there."""
+    images = document.get(SURVEY_IMAGES_KEY)
+    if images is None:
+        return None, None
+    if not isinstance(images, dict) or not all(
+        isinstance(images.get(side), str) and images[side] for side in ("left", "right")
+    ):
+        raise InputError(f"survey.{SURVEY_IMAGES_KEY}: expected a left and a right image path")
+    out_dir = output.resolve().parent
+    frames = {}
+    for side in ("left", "right"):
+        path = (survey_path.resolve().parent / images[side]).resolve()
+        if not path.is_file():
+            return None, f"the survey's {side} image {path} is not there"
+        frames[side] = os.path.relpath(path, out_dir)
+    return frames, None
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Read the survey, calibrate, write the calibration atomically, return the summary."""
-    survey = survey_from_dict(read_json(args.survey, "survey"))
+    document = read_json(args.survey, "survey")
+    survey = survey_from_dict(document)
+    frames, missing = survey_frames(document, Path(args.survey), Path(args.output))
     options = CalibrateOptions(
         method=args.method,
         regulate_focal=args.regulate_focal,
@@ -83,5 +111,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         camera_height_m=args.camera_height_m,
     )
     cal = calibrate_survey(survey, options)
-    write_json_atomic(args.output, calibration_to_dict(cal))
-    return {**summary(cal), "output": str(args.output)}
+    out = calibration_to_dict(cal)
+    if frames is not None:
+        out[SURVEY_FRAMES_KEY] = frames  # the daemon turns the import onto the landing
+    elif missing is not None:
+        print(
+            f"towerwatch calibrate: {missing}; the calibration names no survey frames, so "
+            "an import after a preset recall keeps the landing's error",
+            file=sys.stderr,
+        )
+    write_json_atomic(args.output, out)
+    return {**summary(cal), SURVEY_FRAMES_KEY: frames, "output": str(args.output)}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 
 from towerwatch.fileio import read_json, write_json_atomic
 from towerwatch.formats.calibration_file import calibration_from_dict
+from towerwatch.formats.survey_file import SURVEY_IMAGES_KEY
 from towerwatch.formats.survey_proposal import points_from_markers, survey_document
 from towerwatch.geometry.errors import InputError
 from towerwatch.vision.markers import MarkerParams, propose_survey
@@ -122,7 +124,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if given is not None and given.intrinsics:
         result = replace(result, survey=replace(result.survey, intrinsics=given.intrinsics))
     images = {"left": str(args.left_image), "right": str(args.right_image)}
-    write_json_atomic(args.output, survey_document(result, images))
+    document = survey_document(result, images)
+    # The frames the pixels were found in, for `calibrate` to name as the survey frames.
+    out_dir = Path(args.output).resolve().parent
+    document[SURVEY_IMAGES_KEY] = {
+        side: os.path.relpath(Path(path).resolve(), out_dir) for side, path in images.items()
+    }
+    write_json_atomic(args.output, document)
     return {
         "found": {side: a.found() for side, a in result.associations.items()},
         "markers": len(points),

@@ -11,6 +11,9 @@ from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.survey import Intrinsics, Survey, SurveyPoint
 
 SURVEY_FORMAT = "towerwatch.survey/1"
+# Optional: {"left": path, "right": path}, the images the pixels were found in, relative to
+# the survey file (`calibrate` names them in the calibration file as its survey frames).
+SURVEY_IMAGES_KEY = "images"
 MAX_DISTORTION = 100.0
 
 
