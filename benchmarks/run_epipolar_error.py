@@ -18,6 +18,10 @@ triangulation error of true pixel pairs (scene points on the left grid, projecte
 true cameras) shows what the update does along the lines, where the tie points are blind.
 `--landing-sigma-deg` turns both domes about their centres (seeded, per axis) between the
 survey and the reference frames, as a preset recall does: the truth is then the landed pose.
+The summary's third stage turns the survey calibration onto the landing first, measured
+between the survey frames (the pole in view, rendered at the surveyed pose) and the
+reference frames (`monitoring.landing`, what the daemon does when it imports a calibration
+file that names its survey frames), and then updates it on the tie points.
 
 `--summary-seeds` adds one row per further seed (a range or a list) and the medians over
 them, so that one seed's luck does not stand for the method. Prints a Markdown section.
@@ -44,10 +48,12 @@ from towerwatch.geometry.calibration import StereoCalibration, rotation_from_vec
 from towerwatch.geometry.camera import Camera, normalized_from_pixels, project  # noqa: E402
 from towerwatch.geometry.relative_orientation import refine_relative_orientation  # noqa: E402
 from towerwatch.geometry.triangulation import linear_point  # noqa: E402
+from towerwatch.monitoring.landing import correct_landing  # noqa: E402
 from towerwatch.sim.optics import camera_at, preset_position  # noqa: E402
 from towerwatch.sim.render import Renderer  # noqa: E402
 from towerwatch.sim.scene import PoleGrid, Scene, load_scene  # noqa: E402
 from towerwatch.vision.epipolar import epipolar_segment_px  # noqa: E402
+from towerwatch.vision.registration import rotation_angle_deg  # noqa: E402
 from towerwatch.vision.tiepoints import find_tie_points  # noqa: E402
 
 GRID_U = (200.0, 960.0, 1700.0)
@@ -124,6 +130,37 @@ def landed(cam: Camera, rng: np.random.Generator, sigma_deg: float) -> Camera:
     return cam.with_pose(R, -R @ cam.center_gcs)
 
 
+def stages(
+    cal: StereoCalibration,
+    frames: dict[str, np.ndarray],
+    survey_frames: dict[str, np.ndarray] | None,
+    true_turns: dict[str, np.ndarray],
+) -> tuple[list[StereoCalibration], list[str]]:
+    """The calibrations compared: the survey's, its update on the reference pair and, with
+    survey frames, the update of its landing-corrected form; and each update's state (the
+    landing's measured turn, and in brackets its error against `true_turns`, millidegrees)."""
+    cals, states = [cal], []
+    starts = [cal]
+    if survey_frames is not None:
+        landing = correct_landing(cal, survey_frames, frames)
+        if landing.calibration is None:
+            states.append(f"landing refused: {landing.reason}")
+        else:
+            starts.append(landing.calibration)
+            turns = ", ".join(
+                f"{landing.registrations[s].angle_deg:.3f} deg ("
+                f"{1e3 * rotation_angle_deg(landing.registrations[s].R_delta.T @ true_turns[s]):.2f})"
+                for s in ("left", "right")
+            )
+            states.append(f"landing {turns}")
+    for start in starts:
+        ties = find_tie_points(frames["left"], frames["right"], start.left, start.right)
+        ro = refine_relative_orientation(start, ties.uv_left, ties.uv_right)
+        cals.append(ro.calibration)
+        states.append(f"accepted, {ro.inliers} ties" if ro.accepted else f"refused: {ro.reason}")
+    return cals, states
+
+
 def summary_rows(
     scene: Scene,
     surveyed: dict[str, Camera],
@@ -131,41 +168,39 @@ def summary_rows(
     frames: dict[str, np.ndarray],
     seeds: list[int],
     sigma_px: float,
+    survey_frames: dict[str, np.ndarray] | None = None,
 ) -> list[str]:
-    """One row per seed, survey -> updated, and the medians over the seeds."""
+    """One row per seed, survey -> updated (-> landing corrected and updated), and the
+    medians over the seeds."""
+    true_turns = {s: true[s].R @ surveyed[s].R.T for s in ("left", "right")}
     out = [
         "| seed | update | largest offset, px (120-400 m) | 3-D error median at 160 m, m "
         "| at 320 m, m | height error p95 at 320 m, m |",
         "|---|---|---|---|---|---|",
     ]
-    cols: list[list[float]] = [[] for _ in range(8)]
+    figures: list[list[list[float]]] = []  # seed -> figure -> stage
     for seed in seeds:
         cal = calibrate_survey(survey_from(scene, surveyed, np.random.default_rng(seed), sigma_px))
-        ties = find_tie_points(frames["left"], frames["right"], cal.left, cal.right)
-        ro = refine_relative_orientation(cal, ties.uv_left, ties.uv_right)
-        vals = []
-        for c in (cal, ro.calibration):
-            vals.append(_worst(true, c)[1])
-        for z in (160.0, 320.0):
-            for c in (cal, ro.calibration):
-                vals.append(float(np.median(triangulation_errors(true, c, z)[0])))
-        for c in (cal, ro.calibration):
-            vals.append(float(np.percentile(triangulation_errors(true, c, 320.0)[1], 95)))
-        for col, x in zip(cols, vals, strict=True):
-            col.append(x)
-        pairs = [f"{vals[i]:.2f} -> {vals[i + 1]:.2f}" for i in range(0, 8, 2)]
-        state = f"accepted, {ro.inliers} ties" if ro.accepted else f"refused: {ro.reason}"
-        out.append(f"| {seed} | {state} | " + " | ".join(pairs) + " |")
-    med = [float(np.median(c)) for c in cols]
-    better = [sum(b < a for a, b in zip(cols[i], cols[i + 1], strict=True)) for i in range(0, 8, 2)]
-    out.append(
-        "| median | | "
-        + " | ".join(
-            f"{med[i]:.2f} -> {med[i + 1]:.2f} (better in {better[i // 2]} of {len(seeds)})"
-            for i in range(0, 8, 2)
+        cals, states = stages(cal, frames, survey_frames, true_turns)
+        vals = [
+            [_worst(true, c)[1] for c in cals],
+            [float(np.median(triangulation_errors(true, c, 160.0)[0])) for c in cals],
+            [float(np.median(triangulation_errors(true, c, 320.0)[0])) for c in cals],
+            [float(np.percentile(triangulation_errors(true, c, 320.0)[1], 95)) for c in cals],
+        ]
+        figures.append(vals)
+        cells = [" -> ".join(f"{x:.2f}" for x in fig) for fig in vals]
+        out.append(f"| {seed} | {'; '.join(states)} | " + " | ".join(cells) + " |")
+    cells = []
+    for k in range(4):
+        per_stage = np.array([f[k] for f in figures if len(f[k]) == len(figures[0][k])])
+        med = " -> ".join(f"{x:.2f}" for x in np.median(per_stage, axis=0))
+        better = ", ".join(
+            str(int(np.sum(per_stage[:, j] < per_stage[:, 0])))
+            for j in range(1, per_stage.shape[1])
         )
-        + " |"
-    )
+        cells.append(f"{med} (better than the survey in {better} of {len(per_stage)})")
+    out.append("| median | | " + " | ".join(cells) + " |")
     return out
 
 
@@ -222,6 +257,11 @@ def main() -> int:
         s: renderer.render(true[s], np.random.default_rng([7, k]))
         for k, s in enumerate(("left", "right"))
     }
+    survey_renderer = Renderer(dataclasses.replace(scene, obstacles=(), check_poles=()))
+    survey_frames = {  # the pole in view, the domes where they were surveyed
+        s: survey_renderer.render(surveyed[s], np.random.default_rng([8, k]))
+        for k, s in enumerate(("left", "right"))
+    }
     for seed in seeds:
         cal = calibrate_survey(
             survey_from(scene, surveyed, np.random.default_rng(seed), args.sigma_px)
@@ -276,9 +316,12 @@ def main() -> int:
         out.append("")
     if summary_seeds:
         out += [
-            f"Seeds {args.summary_seeds}, one row each, survey -> updated:",
+            f"Seeds {args.summary_seeds}, one row each, survey -> updated -> landing corrected "
+            "from the survey frames (`monitoring.landing`) and updated:",
             "",
-            *summary_rows(scene, surveyed, true, frames, summary_seeds, args.sigma_px),
+            *summary_rows(
+                scene, surveyed, true, frames, summary_seeds, args.sigma_px, survey_frames
+            ),
             "",
         ]
     print("\n".join(out))
