@@ -43,6 +43,7 @@ import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -703,6 +704,7 @@ def bench_false_alarms_real(
     reg_err_px: list[float] = []
     landing_deg: list[float] = []
     t_start = time.perf_counter()
+    codec_pool = ThreadPoolExecutor(len(SIDES), thread_name_prefix="codec")
     while counts["cycles"] < max_cycles and time.perf_counter() - t_start < seconds:
         c = counts["cycles"]
         counts["cycles"] += 1
@@ -716,7 +718,12 @@ def bench_false_alarms_real(
         r = base.with_scene(dataclasses.replace(rest, obstacles=tuple(now_plants)))
         raw = {s: r.render(cams[s], rng) for s in SIDES}
         t1 = time.perf_counter()
-        imgs = {s: through_codec(raw[s], [seed, 4, c, k]) for k, s in enumerate(SIDES)}
+        # the two domes' encodes are separate ffmpeg processes: run them side by side
+        jobs = {
+            s: codec_pool.submit(through_codec, raw[s], [seed, 4, c, k])
+            for k, s in enumerate(SIDES)
+        }
+        imgs = {s: job.result() for s, job in jobs.items()}
         t2 = time.perf_counter()
         regs, moved = {}, []
         for s in () if true_pose else SIDES:  # as the daemon: each camera re-registered
@@ -795,6 +802,7 @@ def bench_false_alarms_real(
                 f"{counts['phantoms']} with phantoms, {counts['measured']} measured, "
                 f"{counts['with_candidates']} with candidates, {counts['camera_moved']} "
                 f"camera moved, refused {refused}")  # fmt: skip
+    codec_pool.shutdown()
     elapsed = time.perf_counter() - t_start
     log(f"fa-real: {counts} refused {refused} in {elapsed:.0f} s")
     return {
