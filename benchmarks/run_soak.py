@@ -257,8 +257,42 @@ def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, f
         + ", ".join(f"{n} {o}" for o, n in sorted(f["outcomes"].items()))
         + ".",
         "",
+        *stage_table(result),
     ]
     return "\n".join(out)
+
+
+def stage_table(result: SoakResult) -> list[str]:
+    """Median seconds per cycle stage, for fault-free quiet and intrusion cycles, and the
+    health check plus spool drain the daemon runs after each cycle: where a cycle's time goes."""
+    groups = {
+        "quiet": [g for g in result.logs if not g.fault and g.intrusion is None and g.stages],
+        "intrusion": [
+            g for g in result.logs if not g.fault and g.intrusion is not None and g.stages
+        ],
+    }
+    names = list(dict.fromkeys(k for logs in groups.values() for g in logs for k in g.stages))
+    if not names:
+        return []
+    out = [
+        "Median seconds per stage (fault-free cycles):",
+        "",
+        "| cycles | n | " + " | ".join(names) + " | cycle | health + drain |",
+        "|---|---|" + "---|" * (len(names) + 2),
+    ]
+    for label, logs in groups.items():
+        if not logs:
+            continue
+        cells = [
+            f"{statistics.median(g.stages[k] for g in logs if k in g.stages):.3f}"
+            if any(k in g.stages for g in logs)
+            else "-"
+            for k in names
+        ]
+        cells.append(f"{statistics.median(g.wall_s for g in logs):.3f}")
+        cells.append(f"{statistics.median(g.after_s for g in logs):.3f}")
+        out.append(f"| {label} | {len(logs)} | " + " | ".join(cells) + " |")
+    return [*out, ""]
 
 
 class HeapDiff:

@@ -526,6 +526,8 @@ class CycleLog:
     health_error: str | None = None
     error: str | None = None
     res: dict[str, int] = field(default_factory=dict)
+    stages: dict[str, float] = field(default_factory=dict)  # the cycle's stage timings, s
+    after_s: float = 0.0  # the health check and spool drain after it (the daemon's jobs)
 
 
 @dataclass
@@ -744,12 +746,14 @@ def _cycles(
             log.queued = out.queued
             log.snapshot = _here(out.snapshot_path) if out.snapshot_path else None
             log.alarms_returned = tuple(int(str(a)) for a in out.alarms_raised)
+            log.stages = {_here(k): round(v, 4) for k, v in out.stage_timings_s.items()}
         log.wall_s = time.perf_counter() - t0
         try:  # the daemon's health job
             monitor.health_check()
         except OperationalError as exc:
             log.health_error = str(exc).splitlines()[0][:200]
         monitor.drain_spool()  # the daemon's drain job
+        log.after_s = time.perf_counter() - t0 - log.wall_s
         stats = monitor.store.stats() if monitor.store is not None else None
         log.spool_after = stats.records if stats is not None else 0
         log.res = resources(sample=k in sampled)
