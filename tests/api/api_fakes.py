@@ -32,6 +32,7 @@ from towerwatch.monitoring.service import (
     MonitorError,
     MonitorService,
     MonitorStatus,
+    NotAtPresets,
     NotCalibrated,
     ReferenceCapture,
     UnknownConductor,
@@ -207,6 +208,7 @@ class FakeMonitor:
 
     - ``busy``: views whose cycle lock is held (run_cycle_now / capture_reference: CycleBusy)
     - ``capture_error``: reason of CaptureFailed from capture_reference
+    - ``off_preset``: reason of NotAtPresets from capture_reference
     - ``daemon_error``: reason of a plain MonitorError from every call but view_names
     - ``images``: what capture_reference returns (replace to test unusable frames)
     """
@@ -226,6 +228,7 @@ class FakeMonitor:
         self.queues = {view: FlaggedPoints(view, max_pending) for view in views}
         self.busy: set[str] = set()
         self.capture_error: str | None = None
+        self.off_preset: str | None = None  # NotAtPresets from capture_reference
         self.conductor_error: str | None = None  # NotCalibrated from measure_conductors
         self.conductor_calls: list[tuple[str, dict[str, Any] | None]] = []
         self.conductor_answer: dict[str, Any] = {
@@ -329,6 +332,8 @@ class FakeMonitor:
         self._hold(view)
         if self.capture_error is not None:
             raise CaptureFailed(self.capture_error)
+        if self.off_preset is not None:
+            raise NotAtPresets(self.off_preset)
         return ReferenceCapture(dict(self.images), dict(self.ptz_poses), datetime.now(UTC))
 
     def measure_conductors(

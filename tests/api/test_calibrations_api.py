@@ -290,7 +290,14 @@ def test_recalibration_flow(
 
 @pytest.mark.parametrize(
     ("failure", "code"),
-    [("capture", 503), ("busy", 409), ("images", 503), ("daemon", 503), ("gone-view", 409)],
+    [
+        ("capture", 503),
+        ("off-preset", 409),
+        ("busy", 409),
+        ("images", 503),
+        ("daemon", 503),
+        ("gone-view", 409),
+    ],
 )
 def test_failed_activation_keeps_the_old_calibration(
     client: TestClient,
@@ -307,6 +314,8 @@ def test_failed_activation_keeps_the_old_calibration(
     notified = len(monitor.changed)
     if failure == "capture":
         monitor.capture_error = "right camera not at its preset"
+    elif failure == "off-preset":
+        monitor.off_preset = "the left dome stands 7.50° from its preset 1"
     elif failure == "busy":
         monitor.busy.add(VIEW)
     elif failure == "images":
@@ -319,6 +328,8 @@ def test_failed_activation_keeps_the_old_calibration(
     assert response.status_code == code, response.text
     if failure == "capture":
         assert "right camera not at its preset" in response.json()["detail"]
+    if failure == "off-preset":
+        assert "stands 7.50° from its preset 1" in response.json()["detail"]
     with factory() as s:
         assert get_active_calibration(s, VIEW).id == old  # type: ignore[union-attr]
         assert s.get(Calibration, new).active is False  # type: ignore[union-attr]

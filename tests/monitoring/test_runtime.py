@@ -38,7 +38,13 @@ from towerwatch.monitoring.cycle import CycleParams
 from towerwatch.monitoring.detector import Candidate
 from towerwatch.monitoring.orientation import ReferenceOrientationParams
 from towerwatch.monitoring.runtime import Monitor
-from towerwatch.monitoring.service import CaptureFailed, CycleBusy, NotCalibrated, UnknownView
+from towerwatch.monitoring.service import (
+    CaptureFailed,
+    CycleBusy,
+    NotAtPresets,
+    NotCalibrated,
+    UnknownView,
+)
 from towerwatch.sim.cameras import SimulatedPair
 from towerwatch.sim.demo_site import demo_config, survey_where_heads_stand
 from towerwatch.sim.optics import camera_at
@@ -235,15 +241,9 @@ def test_capture_reference_does_not_move_the_heads(
     heads = {side: site.pair.cameras[side].ptz for side in SIDES}
     homes = {side: heads[side].position() for side in SIDES}
     try:
-        for side in SIDES:  # off the preset, so a capture that moved them would show it
-            home = homes[side]
-            heads[side].absolute_move(
-                PTZPosition(home.pan_deg + 1.5, home.tilt_deg + 0.8, home.zoom)
-            )
-        deadline = time.monotonic() + WAIT_S
-        while any(h.moving() for h in heads.values()):
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        # Off the preset (within its 0.5 deg tolerance), so a capture that moved them to it
+        # would show.
+        _move_heads(site, dict.fromkeys(SIDES, (0.3, -0.2)))
         before = {side: heads[side].position() for side in SIDES}
         capture = monitor.capture_reference("span-a")
         after = {side: heads[side].position() for side in SIDES}
@@ -251,6 +251,7 @@ def test_capture_reference_does_not_move_the_heads(
         for side in SIDES:
             heads[side].goto_preset("1")
     assert after == before
+    assert homes != before
     w, h = site.pair.scene.image_size
     for side in SIDES:
         image = capture.images[side]
@@ -261,6 +262,43 @@ def test_capture_reference_does_not_move_the_heads(
         assert abs(pose["zoom"] - before[side].zoom) < 0.15
     assert capture.captured_at.tzinfo is not None
     assert not monitor.status().views[0].running
+
+
+def _move_heads(site: Site, offsets_deg: dict[str, tuple[float, float]]) -> None:
+    """Each head turned by (pan, tilt) deg from its preset; returns once both stand."""
+    for side, (dpan, dtilt) in offsets_deg.items():
+        ptz = site.pair.cameras[side].ptz
+        preset = ptz.presets()[0].position
+        ptz.absolute_move(PTZPosition(preset.pan_deg + dpan, preset.tilt_deg + dtilt, preset.zoom))
+    deadline = time.monotonic() + WAIT_S
+    while any(site.pair.cameras[side].ptz.moving() for side in SIDES):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+
+
+def test_capture_reference_refuses_a_dome_off_the_views_preset(
+    site: Site, make_monitor: Callable[..., Monitor]
+) -> None:
+    """As after another view's cycle: the frames would belong to another pose. The left dome
+    speaks ONVIF, whose presets report their poses; the right one's ISAPI list does not, and
+    it cannot be checked."""
+    monitor = make_monitor(site)
+    heads = {side: site.pair.cameras[side].ptz for side in SIDES}
+    try:
+        _move_heads(site, {"left": (1.5, 0.8)})
+        before = heads["left"].position()
+        with pytest.raises(NotAtPresets, match=r"the left dome stands 1\.50° .* preset 1"):
+            monitor.capture_reference("span-a")
+        assert heads["left"].position() == before  # not moved
+        assert not monitor.status().views[0].running  # the lock was released
+        heads["left"].goto_preset("1")
+        _move_heads(site, {"right": (1.5, 0.8)})
+        assert monitor.capture_reference("span-a").ptz_poses["right"]["pan_deg"] == pytest.approx(
+            heads["right"].position().pan_deg, abs=0.15
+        )
+    finally:
+        for side in SIDES:
+            heads[side].goto_preset("1")
 
 
 def test_capture_reference_fails_with_the_reason(

@@ -66,6 +66,7 @@ from towerwatch.monitoring.service import (
     CycleBusy,
     MonitorError,
     MonitorStatus,
+    NotAtPresets,
     NotCalibrated,
     ReferenceCapture,
     UnknownConductor,
@@ -338,7 +339,9 @@ class Monitor:
             self.store.drain()
 
     def capture_reference(self, view: str) -> ReferenceCapture:
-        """Frames and reported poses of both domes where they stand (they are not moved)."""
+        """Frames and reported poses of both domes where they stand (they are not moved);
+        NotAtPresets when a dome stands off the view's preset (another view's cycle, or a
+        hand on the dome's web page, turned it): such frames would calibrate another pose."""
         state = self._state(view)
         if not state.lock.acquire(blocking=False):
             raise CycleBusy(f"view {view} is in a cycle or a reference capture")
@@ -347,7 +350,9 @@ class Monitor:
                 raise CycleBusy(f"the cameras are in a cycle of view {self._camera_holder}")
             self._camera_holder = view
             try:
-                return self._capture(view)
+                capture = self._capture(view)
+                self._check_at_presets(state.config, capture)
+                return capture
             finally:
                 self._camera_holder = None
                 self._camera_lock.release()
@@ -636,6 +641,30 @@ class Monitor:
                 at=now,
             )
             return row.id
+
+    def _check_at_presets(self, view: ViewConfig, capture: ReferenceCapture) -> None:
+        """NotAtPresets unless each dome stands within the preset tolerance of the view's
+        preset (a dome that reports no pose for it cannot be checked, and passes)."""
+        presets = {"left": view.left_preset_id, "right": view.right_preset_id}
+        p = self.params
+        for side in SIDES:
+            try:
+                known = {q.id: q.position for q in self.cameras[side].presets()}
+            except DeviceError as exc:
+                raise CaptureFailed(f"view {view.name}: {self._scrub(str(exc))}") from None
+            target = known.get(presets[side])
+            if target is None:
+                continue
+            pose = capture.ptz_poses[side]
+            at = PTZPosition(pose["pan_deg"], pose["tilt_deg"], pose["zoom"])
+            off_deg = pose_error_deg(at, target)
+            if off_deg > p.preset_tolerance_deg or abs(at.zoom - target.zoom) > p.zoom_tolerance:
+                raise NotAtPresets(
+                    f"view {view.name}: the {side} dome stands {off_deg:.2f}° (zoom "
+                    f"{at.zoom:.2f} for {target.zoom:.2f}) from its preset {presets[side]}; "
+                    "drive both domes to the view's presets (a cycle of the view does) and "
+                    "retry without moving them"
+                )
 
     def _goto_presets(self, view: ViewConfig) -> None:
         """Both domes to the view's presets, waiting until each stands at (or still near) it."""

@@ -43,6 +43,10 @@ class CaptureFailed(MonitorError):
     """Reference frames could not be captured (camera offline, not at its preset, ...)."""
 
 
+class NotAtPresets(CaptureFailed):
+    """A dome does not stand at the view's preset: frames taken now belong to another pose."""
+
+
 @dataclass(frozen=True)
 class CameraHealth:
     """One camera as the daemon last saw it."""

@@ -46,6 +46,7 @@ from towerwatch.monitoring.service import (
     CycleBusy,
     MonitorError,
     MonitorService,
+    NotAtPresets,
     NotCalibrated,
     UnknownConductor,
     UnknownView,
@@ -174,7 +175,10 @@ PROPOSAL_BODY = Body(
     summary="Find the surveyed pole markers in the cameras' current frames (a survey to review)",
     responses={
         404: {"description": "no view has this name"},
-        409: {"description": "the view is busy, or there are no nominal cameras"},
+        409: {
+            "description": "the view is busy, there are no nominal cameras, or a dome does "
+            "not stand at the view's preset"
+        },
         422: {"description": "the markers cannot be found or associated; detail says why"},
         **_NO_DAEMON,
     },
@@ -201,7 +205,7 @@ def propose_survey_route(
             return propose_from_cameras(session, monitor, target_view, markers, nominal, key.name)
         except ProposalRefused as exc:
             raise input_error(("body",), str(exc)) from exc
-        except NoNominalCameras as exc:
+        except (NoNominalCameras, NotAtPresets) as exc:
             raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
@@ -212,8 +216,8 @@ def propose_survey_route(
         404: {"description": "no calibration has this id"},
         409: {
             "description": "the view is busy or not configured, it has active clearance "
-            "alarms (see force), the calibration document is unusable, or the cameras' frame "
-            "size is not the calibration's"
+            "alarms (see force), the calibration document is unusable, the cameras' frame "
+            "size is not the calibration's, or a dome does not stand at the view's preset"
         },
         **_NO_DAEMON,
     },
@@ -250,7 +254,7 @@ def activate_calibration_route(
         raise HTTPException(
             status.HTTP_409_CONFLICT, f"the daemon has no view of calibration {calibration_id}"
         ) from exc
-    except (CalibrationUnusable, CorridorNotClear) as exc:
+    except (CalibrationUnusable, CorridorNotClear, NotAtPresets) as exc:
         logger.warning("calibration %d not activated: %s", calibration_id, exc)
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     except CycleBusy as exc:
