@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
 
+from towerwatch.geometry import conductor as conductor_module
 from towerwatch.geometry.conductor import (
     Catenary,
     Clearance,
@@ -261,6 +262,24 @@ def test_clearance_bounds_hold_over_random_ellipsoids() -> None:
             assert np.all(got <= truth + 1e-9), (trial, cat.name, got, truth)
             slack.append(truth[0] - got[0])
     assert float(np.median(slack)) < 0.5  # 300 samples miss the exact minimum by a little
+
+
+def test_clearance_bounds_solve_the_curve_where_its_minimum_can_be_and_match_all_of_it() -> None:
+    """The pruned solve (points whose distance to the ellipsoid may be the least) gives the
+    distance and nearest point of solving all 2049 samples, from spheres to long cigars."""
+    cat = Catenary.from_sag("A", [0, -6, 30], [300, -6, 30], 9.0)
+    rng = np.random.default_rng(7)
+    curve = cat.point_at(np.linspace(0.0, cat.span_m, conductor_module._N_BOUND))
+    half_step = 0.5 * float(np.max(np.linalg.norm(np.diff(curve, axis=0), axis=1)))
+    for trial in range(40):
+        X = np.array([rng.uniform(-20, 320), rng.uniform(-25, 25), rng.uniform(0, 40)])
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.01, 8.0, size=3)
+        cov = A @ A.T
+        (bound,) = clearance_bounds([cat], X, cov, 3.0)
+        full = conductor_module._distance_to_ellipsoid(curve, X, cov, 3.0)
+        k = int(np.argmin(full))
+        assert bound.distance_m == pytest.approx(max(full[k] - half_step, 0.0), abs=1e-12), trial
+        assert np.array_equal(bound.nearest_gcs, curve[k]), trial
 
 
 SAG_SPAN = Catenary.from_sag("A", [0, 0, 30], [300, 0, 30], 9.0)

@@ -464,13 +464,19 @@ def clearance_bounds(
     if cov is None or not (math.isfinite(k_sigma) and k_sigma >= 0.0):
         raise InputError(f"a clearance bound needs a covariance and k_sigma >= 0, got {k_sigma!r}")
     bounds = []
+    w = np.linalg.eigvalsh(cov)
+    a_min, a_max = k_sigma * np.sqrt(np.clip(w[[0, -1]], 0.0, None))  # semi-axes
     for cat in catenaries:
         at_x = clearance_to(cat, X, cov)
         curve = cat.point_at(np.linspace(0.0, cat.span_m, _N_BOUND))
         half_step = 0.5 * float(np.max(np.linalg.norm(np.diff(curve, axis=0), axis=1)))
-        to_ellipsoid = _distance_to_ellipsoid(curve, X, cov, k_sigma)
-        nearest = int(np.argmin(to_ellipsoid))
-        distance_m = max(float(to_ellipsoid[nearest]) - half_step, 0.0)
+        # Solved only where the minimum can be: the ellipsoid holds the ball of radius a_min
+        # and lies in the one of a_max, so r - a_max <= distance <= max(r - a_min, 0).
+        r = np.linalg.norm(curve - X, axis=1)
+        can = np.flatnonzero(r - a_max <= np.min(np.maximum(r - a_min, 0.0)) + 1e-9)
+        to_ellipsoid = _distance_to_ellipsoid(curve[can], X, cov, k_sigma)
+        nearest = int(can[np.argmin(to_ellipsoid)])
+        distance_m = max(float(np.min(to_ellipsoid)) - half_step, 0.0)
         vertical_m = _vertical_bound(cat, X, cov, k_sigma)
         horizontal_m = max(at_x.horizontal_m - k_sigma * at_x.sigma_horizontal_m, 0.0)
         # a copy: a row view would keep the whole 2049-point curve alive with the result
