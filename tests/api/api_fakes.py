@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from towerwatch.formats.calibration_file import calibration_to_dict
 from towerwatch.formats.survey_file import survey_to_dict
 from towerwatch.geometry.calibrate import calibrate_survey
+from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.monitoring.detector import Candidate, FlaggedPoints
 from towerwatch.monitoring.service import (
     CameraHealth,
@@ -229,6 +230,7 @@ class FakeMonitor:
         self.busy: set[str] = set()
         self.capture_error: str | None = None
         self.off_preset: str | None = None  # NotAtPresets from capture_reference
+        self.mount_nominal: StereoCalibration | None = None  # nominal_cameras' answer
         self.conductor_error: str | None = None  # NotCalibrated from measure_conductors
         self.conductor_calls: list[tuple[str, dict[str, Any] | None]] = []
         self.conductor_answer: dict[str, Any] = {
@@ -351,6 +353,10 @@ class FakeMonitor:
         if unknown:
             raise UnknownConductor(f"no conductor {', '.join(sorted(unknown))} in the config")
         return {"view": view, **self.conductor_answer}
+
+    def nominal_cameras(self, capture: ReferenceCapture) -> StereoCalibration | None:
+        """`mount_nominal`: what the config's mounts would give (None: no mounts)."""
+        return self.mount_nominal
 
     def calibration_changed(self, view: str) -> None:
         """Record the call and which calibration the daemon would load now."""

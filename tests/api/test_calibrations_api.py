@@ -29,7 +29,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.api import create_app
-from towerwatch.formats.calibration_file import calibration_to_dict
+from towerwatch.formats.calibration_file import calibration_from_dict, calibration_to_dict
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import project
 from towerwatch.sim.observe import pole_markers, true_cameras
@@ -505,9 +505,15 @@ def test_a_proposal_finds_the_markers_in_the_cameras_frames(
     with factory() as s:
         audit = s.scalars(select(Audit).where(Audit.action == "calibration.propose")).all()
         assert len(audit) == 1 and audit[0].who == "admin-key"
-    # Without nominal cameras and without an active calibration: 409 naming the problem.
+    # Without nominal cameras, an active calibration or mounts: 409 naming the problem.
     refused = client.post(proposals, json=markers, headers=auth(tokens["admin"]))
     assert refused.status_code == 409 and "nominal" in refused.json()["detail"]
+    assert "mount" in refused.json()["detail"]
+    # With the cameras' mounts in the config, their PTZ poses give the nominal.
+    monitor.mount_nominal = calibration_from_dict(nominal)
+    by_mounts = client.post(proposals, json=markers, headers=auth(tokens["admin"]))
+    assert by_mounts.status_code == 200, by_mounts.text
+    assert by_mounts.json()["found"] == body["found"]
     assert client.post(proposals, json=markers, headers=auth(tokens["operator"])).status_code == 403
 
 

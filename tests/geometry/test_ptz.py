@@ -9,14 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from towerwatch.devices.base import PTZPosition
 from towerwatch.geometry.ptz import (
     DS2DE4220_MAX_ZOOM,
     R_from_pan_tilt,
     angle_between_rotations_deg,
     focal_px_from_zoom,
+    nominal_camera,
     pan_tilt_from_R,
     zoom_from_focal_px,
 )
+from towerwatch.sim.optics import camera_at, preset_position
+from towerwatch.sim.scene import load_scene
 
 
 def _wrap(a: float) -> float:
@@ -109,3 +113,22 @@ def test_zoom_focal_round_trip(zoom: float, f_wide_mm: float, pitch_um: float) -
 @given(st.floats(1.0, DS2DE4220_MAX_ZOOM), st.floats(1.0, DS2DE4220_MAX_ZOOM))
 def test_focal_is_proportional_to_zoom(z1: float, z2: float) -> None:
     assert focal_px_from_zoom(z2) / focal_px_from_zoom(z1) == pytest.approx(z2 / z1, rel=1e-12)
+
+
+def test_the_nominal_camera_of_a_mount_is_the_simulated_dome_but_for_the_lens_table() -> None:
+    """With the mount surveyed (position, pan zero, roll), the PTZ reading gives the dome's
+    pose exactly; the focal length is the lens table's, a few per cent off the true one."""
+    scene = load_scene("demo")
+    for spec in (scene.left, scene.right):
+        for pose in (preset_position(spec), PTZPosition(spec.pan_deg + 40.0, 12.0, 7.5)):
+            true = camera_at(spec, pose)
+            cam = nominal_camera(
+                spec.position_gcs, pose.pan_deg, pose.tilt_deg, pose.zoom, scene.image_size,
+                spec.pan_zero_deg, spec.roll_deg,
+            )  # fmt: skip
+            assert np.allclose(cam.R, true.R, rtol=0.0, atol=1e-12)
+            assert np.allclose(cam.center_gcs, true.center_gcs)
+            assert abs(cam.focal_px / true.focal_px - 1.0) < 0.04
+            assert cam.K[0, 2] == 959.5 and cam.K[1, 2] == 539.5
+    with pytest.raises(ValueError, match="below 1"):
+        nominal_camera((0.0, 0.0, 13.0), 0.0, 0.0, 0.5, (1920, 1080))

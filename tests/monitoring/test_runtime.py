@@ -29,6 +29,7 @@ from towerwatch.config.models import TowerConfig
 from towerwatch.devices.base import PTZCamera, PTZPosition
 from towerwatch.fileio import write_json_atomic
 from towerwatch.formats.calibration_file import calibration_from_dict, calibration_to_dict
+from towerwatch.formats.survey_proposal import points_from_markers
 from towerwatch.geometry.calibrate import calibrate_survey
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import project
@@ -47,12 +48,14 @@ from towerwatch.monitoring.service import (
 )
 from towerwatch.sim.cameras import SimulatedPair
 from towerwatch.sim.demo_site import demo_config, survey_where_heads_stand
+from towerwatch.sim.observe import pole_markers
 from towerwatch.sim.optics import camera_at
 from towerwatch.sim.scene import load_scene
 from towerwatch.storage import calibrations as calibration_store
 from towerwatch.storage.engine import make_engine, make_session_factory
 from towerwatch.storage.migrate import upgrade
 from towerwatch.storage.models import Alarm, Cycle
+from towerwatch.vision.markers import propose_survey
 from towerwatch.vision.registration import rotation_angle_deg
 
 PASSWORD = "Runtime-S3cret-pw"
@@ -299,6 +302,47 @@ def test_capture_reference_refuses_a_dome_off_the_views_preset(
     finally:
         for side in SIDES:
             heads[side].goto_preset("1")
+
+
+def test_the_mounts_and_ptz_poses_give_nominal_cameras_the_markers_are_found_with(
+    site: Site, make_monitor: Callable[..., Monitor]
+) -> None:
+    """A first calibration: no active one, no nominal document; the demo config's mounts."""
+    monitor = make_monitor(site)
+    capture = monitor.capture_reference("span-a")
+    nominal = monitor.nominal_cameras(capture)
+    assert nominal is not None and nominal.image_size == site.pair.scene.image_size
+    for side in SIDES:
+        head = site.pair.cameras[side]
+        true = camera_at(head.spec, head.ptz.position())
+        cam = nominal.camera(side)
+        assert rotation_angle_deg(cam.R @ true.R.T) < 0.05, side  # the pose read back
+        assert np.allclose(cam.center_gcs, true.center_gcs)
+        assert abs(cam.focal_px / true.focal_px - 1.0) < 0.05  # the lens table's focal
+    points, _ = points_from_markers(
+        {
+            "points": [
+                {"id": mid, "pole": pole, "xyz": [float(v) for v in X]}
+                for mid, pole, X in pole_markers(site.pair.scene)
+            ]
+        }
+    )
+    result = propose_survey(
+        capture.images["left"], capture.images["right"], points, nominal.left, nominal.right,
+        nominal.image_size,
+    )  # fmt: skip
+    for side in SIDES:
+        assert result.associations[side].found() >= 0.8 * len(points), side
+    # Without a mount for one camera there is no nominal.
+    no_mount = make_monitor(site)
+    no_mount.config = no_mount.config.model_copy(
+        update={
+            "cameras": no_mount.config.cameras.model_copy(
+                update={"right": no_mount.config.cameras.right.model_copy(update={"mount": None})}
+            )
+        }
+    )
+    assert no_mount.nominal_cameras(capture) is None
 
 
 def test_capture_reference_fails_with_the_reason(

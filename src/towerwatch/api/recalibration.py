@@ -214,6 +214,17 @@ class ProposalRefused(ValueError):
     """The markers could not be found or associated with confidence; the message says why."""
 
 
+def _nominal_from_document(document: Any) -> StereoCalibration:
+    """A nominal calibration document parsed; ProposalRefused when it cannot serve."""
+    try:
+        nominal = calibration_from_dict(document)
+    except GeometryError as exc:
+        raise ProposalRefused(f"nominal: {one_line(str(exc))}") from None
+    if nominal.frame != "gcs":
+        raise ProposalRefused("nominal: the cameras must be in GCS, not the left camera's frame")
+    return nominal
+
+
 class NoNominalCameras(LookupError):
     """A proposal needs approximate cameras: given in the request, or the active calibration."""
 
@@ -229,8 +240,9 @@ def propose_from_cameras(
     """The cameras' current frames, their pole markers found and associated with the surveyed
     ids: a survey for staff to review and upload (nothing is stored but an audit row).
 
-    Nominal cameras: `nominal_document` (towerwatch.calibration/1 in GCS) or else the view's
-    active calibration. Raises NoNominalCameras, ProposalRefused, and the monitor's
+    Nominal cameras: `nominal_document` (towerwatch.calibration/1 in GCS), else the view's
+    active calibration, else the cameras' configured mounts at the PTZ poses of the capture
+    (a first calibration). Raises NoNominalCameras, ProposalRefused, and the monitor's
     UnknownView / CycleBusy / CaptureFailed.
     """
     try:
@@ -239,20 +251,21 @@ def propose_from_cameras(
         raise ProposalRefused(f"markers: {exc}") from None
     if nominal_document is None:
         active = get_active_calibration(session, view)
-        if active is None:
-            raise NoNominalCameras(
-                f"view {view} has no active calibration: give the cameras' approximate "
-                "calibration as 'nominal'"
-            )
-        nominal_document = active.document
-    try:
-        nominal = calibration_from_dict(nominal_document)
-    except GeometryError as exc:
-        raise ProposalRefused(f"nominal: {one_line(str(exc))}") from None
-    if nominal.frame != "gcs":
-        raise ProposalRefused("nominal: the cameras must be in GCS, not the left camera's frame")
+        nominal_document = active.document if active is not None else None
+    nominal = None if nominal_document is None else _nominal_from_document(nominal_document)
     session.commit()  # hold no database lock while the cameras deliver and markers are found
     capture = monitor.capture_reference(view)
+    if nominal is None:
+        try:
+            nominal = monitor.nominal_cameras(capture)
+        except ValueError as exc:  # e.g. a zoom reading below 1
+            raise ProposalRefused(f"nominal from the cameras' mounts: {exc}") from None
+        if nominal is None:
+            raise NoNominalCameras(
+                f"view {view} has no active calibration and the cameras no configured mount: "
+                "give the cameras' approximate calibration as 'nominal', or their mounts "
+                "([cameras.left.mount], [cameras.right.mount])"
+            )
     try:
         result = propose_survey(
             capture.images["left"],

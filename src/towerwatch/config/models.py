@@ -201,6 +201,30 @@ Coordinate = Annotated[float, Field(ge=-1e5, le=1e5, allow_inf_nan=False)]
 # ---------------------------------------------------------------- cameras
 
 
+class CameraMount(_Model):
+    """Where a dome hangs and how it counts pan: with its PTZ reading and the lens's focal
+    length at the reported zoom, the nominal camera a survey proposal associates markers with
+    when the view has no calibration yet (`geometry.ptz.nominal_camera`). A tape-measured
+    position and a compass heading are enough: association allows about 1 deg and 10 %."""
+
+    position_gcs: tuple[Coordinate, Coordinate, Coordinate] = Field(
+        description="The dome's optical centre, GCS metres (about 0.1 m is enough)."
+    )
+    pan_zero_deg: float = Field(
+        default=0.0,
+        ge=-360.0,
+        le=360.0,
+        description="The dome's pan reading when it looks along GCS +y (the line).",
+    )
+    roll_deg: float = Field(default=0.0, ge=-10.0, le=10.0, description="Mounting roll.")
+    f_wide_mm: float = Field(
+        default=4.7, gt=0.0, le=100.0, description="Focal length at zoom 1 (DS-2DE4220IW-D)."
+    )
+    pixel_pitch_um: float = Field(
+        default=2.8, gt=0.0, le=50.0, description="Sensor pixel pitch (1/2.8 in., 1080p)."
+    )
+
+
 class CameraConfig(_Model):
     """One PTZ dome: where it answers, how to log in, which protocol drives PTZ."""
 
@@ -232,6 +256,9 @@ class CameraConfig(_Model):
     )
     move_timeout_s: float = Field(
         default=30.0, gt=0.0, le=300.0, description="Longest wait for a preset move to settle."
+    )
+    mount: CameraMount | None = Field(
+        default=None, description="Where the dome hangs: nominal cameras for survey proposals."
     )
 
     @field_validator("rtsp_url")

@@ -13,6 +13,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from towerwatch.geometry.camera import Camera
+
 Array = NDArray[np.float64]
 
 # DS-2DE4220IW-D: 4.7-94 mm lens (20x optical), 1/2.8" sensor of 1920 x 1080 at about 2.8 um.
@@ -79,6 +81,34 @@ def zoom_from_focal_px(
     7.5
     """
     return focal_px * pixel_pitch_um * 1e-3 / f_wide_mm
+
+
+def nominal_camera(
+    position_gcs: tuple[float, float, float],
+    pan_device_deg: float,
+    tilt_deg: float,
+    zoom: float,
+    image_size: tuple[int, int],
+    pan_zero_deg: float = 0.0,
+    roll_deg: float = 0.0,
+    f_wide_mm: float = DS2DE4220_F_WIDE_MM,
+    pixel_pitch_um: float = DS2DE4220_PIXEL_PITCH_UM,
+) -> Camera:
+    """The camera (GCS -> pixels) a dome at `position_gcs` (m) nominally is at a PTZ reading:
+    R from the pan (less the dome's zero), tilt and roll, f from the zoom, the principal point
+    at the image centre, no distortion. Good to the mount's and the lens table's accuracy.
+
+    >>> cam = nominal_camera((0.0, 0.0, 13.0), 90.0, 0.0, 3.0, (1920, 1080), pan_zero_deg=90.0)
+    >>> cam.R[2].round(6).tolist(), round(cam.focal_px)  # looks along GCS +y
+    ([0.0, 1.0, 0.0], 5036)
+    """
+    f = focal_px_from_zoom(zoom, f_wide_mm, pixel_pitch_um)
+    w, h = image_size
+    K = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    pan_gcs = (pan_device_deg - pan_zero_deg + 180.0) % 360.0 - 180.0
+    R = R_from_pan_tilt(pan_gcs, tilt_deg, roll_deg)
+    C = np.asarray(position_gcs, dtype=np.float64)
+    return Camera(K, np.zeros(5), R, -R @ C)
 
 
 def angle_between_rotations_deg(R_a: Array, R_b: Array) -> float:

@@ -46,6 +46,7 @@ from towerwatch.formats.calibration_file import calibration_from_dict
 from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.errors import InputError
+from towerwatch.geometry.ptz import nominal_camera
 from towerwatch.monitoring.conductor_check import measure_view_conductors
 from towerwatch.monitoring.cycle import (
     ActiveCalibration,
@@ -362,6 +363,29 @@ class Monitor:
     def calibration_changed(self, view: str) -> None:
         """Drop the cached active calibration of the view; the next cycle reloads it."""
         self._state(view).stale = True
+
+    def nominal_cameras(self, capture: ReferenceCapture) -> StereoCalibration | None:
+        """The cameras as the config's mounts and the capture's PTZ poses put them (GCS,
+        nominal), or None when a camera has no mount."""
+        mounts = {"left": self.config.cameras.left.mount, "right": self.config.cameras.right.mount}
+        h, w = capture.images["left"].shape[:2]
+        cams = {}
+        for side in SIDES:
+            mount, pose = mounts[side], capture.ptz_poses[side]
+            if mount is None:
+                return None
+            cams[side] = nominal_camera(
+                mount.position_gcs,
+                pose["pan_deg"],
+                pose["tilt_deg"],
+                pose["zoom"],
+                (w, h),
+                mount.pan_zero_deg,
+                mount.roll_deg,
+                mount.f_wide_mm,
+                mount.pixel_pitch_um,
+            )
+        return StereoCalibration((w, h), cams["left"], cams["right"], method="ptz-mount")
 
     def measure_conductors(
         self, view: str, marks: Mapping[str, Sequence[tuple[float, float]]] | None = None

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     import numpy as np
     from numpy.typing import NDArray
 
+    from towerwatch.geometry.calibration import StereoCalibration
     from towerwatch.monitoring.detector import Candidate
 
 
@@ -124,6 +125,11 @@ class MonitorService(Protocol):
 
     def calibration_changed(self, view: str) -> None:
         """Drop what the daemon cached of the view's active calibration."""
+        ...
+
+    def nominal_cameras(self, capture: ReferenceCapture) -> StereoCalibration | None:
+        """The cameras as the config's mounts and the capture's PTZ poses put them (GCS,
+        nominal: for associating survey markers), or None when a camera has no mount."""
         ...
 
     def measure_conductors(

@@ -50,6 +50,12 @@ def demo_config(
             "username": ends["username"],
             "password": ends["password"],  # the simulator's public default
             "ptz_protocol": protocol,  # one dome over each protocol
+            # where the dome hangs, as staff would tape it: nominal cameras for proposals
+            "mount": {
+                "position_gcs": [float(v) for v in pair.cameras[side].spec.position_gcs],
+                "pan_zero_deg": float(pair.cameras[side].spec.pan_zero_deg),
+                "roll_deg": float(pair.cameras[side].spec.roll_deg),
+            },
         }
     return {
         "tower_id": "demo-220kV-T001",
