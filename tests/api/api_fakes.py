@@ -231,6 +231,7 @@ class FakeMonitor:
         self.capture_error: str | None = None
         self.off_preset: str | None = None  # NotAtPresets from capture_reference
         self.mount_nominal: StereoCalibration | None = None  # nominal_cameras' answer
+        self.nominal_asked_for: dict[str, Any] | None = None
         self.conductor_error: str | None = None  # NotCalibrated from measure_conductors
         self.conductor_calls: list[tuple[str, dict[str, Any] | None]] = []
         self.conductor_answer: dict[str, Any] = {
@@ -355,7 +356,9 @@ class FakeMonitor:
         return {"view": view, **self.conductor_answer}
 
     def nominal_cameras(self, capture: ReferenceCapture) -> StereoCalibration | None:
-        """`mount_nominal`: what the config's mounts would give (None: no mounts)."""
+        """`mount_nominal`: what the config's mounts would give (None: no mounts); the
+        capture's poses are kept in `nominal_asked_for`."""
+        self.nominal_asked_for = dict(capture.ptz_poses)
         return self.mount_nominal
 
     def calibration_changed(self, view: str) -> None:

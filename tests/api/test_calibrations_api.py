@@ -514,6 +514,7 @@ def test_a_proposal_finds_the_markers_in_the_cameras_frames(
     by_mounts = client.post(proposals, json=markers, headers=auth(tokens["admin"]))
     assert by_mounts.status_code == 200, by_mounts.text
     assert by_mounts.json()["found"] == body["found"]
+    assert monitor.nominal_asked_for == by_mounts.json()["ptz_poses"]  # the capture's poses
     assert client.post(proposals, json=markers, headers=auth(tokens["operator"])).status_code == 403
 
 
