@@ -44,9 +44,10 @@ from towerwatch.monitoring.cycle import (
     run_cycle,
 )
 from towerwatch.monitoring.detector import Candidate, DetectionInput
+from towerwatch.monitoring.stereo_detector import StereoDetector
 from towerwatch.sim.optics import camera_at
 from towerwatch.sim.render import Renderer
-from towerwatch.sim.scene import Obstacle
+from towerwatch.sim.scene import Obstacle, Scene
 from towerwatch.storage import calibrations as calibration_store
 from towerwatch.storage.engine import make_engine, make_session_factory
 from towerwatch.storage.forward import StoreAndForward
@@ -550,6 +551,64 @@ def test_a_crane_driving_in_raises_an_alarm_that_updates_then_resolves(
         (row,) = _alarms(rig, id=worst.id)
         assert row.active is (k < n) and row.clear_cycles == k
     assert row.resolved_at is not None and not _alarms(rig, kind="clearance", active=True)
+
+
+@pytest.mark.parametrize("drops", [400, 2500], ids=["light", "heavy"])
+def test_rain_raises_no_clearance_alarm(rig: Rig, active: ActiveCalibration, drops: int) -> None:
+    """Rain over the corridor (sim weather): its streaks pair into "objects" near the
+    conductors that a second pair does not show again (or the frame is refused). What is
+    measured, and so every alarm, stands in the scene (trees under the phases, poles)."""
+    assert rig.pair is not None
+    ctx = rig.context(detectors=[StereoDetector(rig.conductors), BaselineDetector()])
+    for side in ("left", "right"):
+        rig.pair.cameras[side].faults.update({"rain_drops": drops})
+    try:
+        rig.flush_frames()
+        outs = [run_cycle(ctx, active) for _ in range(3)]
+    finally:
+        for side in ("left", "right"):
+            rig.pair.cameras[side].faults.update({"rain_drops": 0})
+        rig.flush_frames()
+    for out in outs:
+        for m in out.measured:  # what rain lets through stands in the scene
+            X, sigma = np.array(m.obj.X_gcs), m.sigma_gcs_m
+            assert _stands_at(rig.scene, X, sigma), (m.uv_left, m.obj.X_gcs, sigma)
+    # The confirmation dropped what rain made (without it, light rain raised critical
+    # alarms near the conductors), or the stereo detector refused the frames.
+    # Heavy rain can also leave too few corners to register a frame: that is reported as
+    # camera_moved (a device fault, nothing measured), which rain does not deserve; known.
+    dropped = [nm for out in outs for nm in out.not_measured if nm.stage == "confirmation"]
+    refused = [out for out in outs if "stereo" in out.detector_errors]
+    unregistered = [out for out in outs if out.outcome == "device_fault"]
+    assert all({f.code for f in out.faults} == {"camera_moved"} for out in unregistered)
+    assert dropped or refused or (drops > 1000 and unregistered), [out.fault for out in outs]
+    assert all("transient" in nm.reason for nm in dropped)
+    # Leave no alarm open: the baseline detector, against references that hold T3, sees
+    # nothing, and what stood there dry resolves.
+    clean = rig.context(detectors=[BaselineDetector()])
+    for _ in range(FAST.resolve_after_n):
+        assert run_cycle(clean, active).outcome == "clear"
+    assert not _alarms(rig, kind="clearance", active=True)
+
+
+def _stands_at(
+    scene: Scene, X: np.ndarray, sigma_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> bool:
+    """X (GCS) is on something standing in the scene, an obstacle or a calibration pole,
+    within 2.5 m plus 3 sigma (a far point's range sigma runs to metres)."""
+    margin_m = 2.5 + 3.0 * max(sigma_m)
+    for o in scene.obstacles:
+        if np.hypot(*(X[:2] - o.foot_gcs[:2])) <= o.width_m / 2 + margin_m:
+            if X[2] <= o.foot_gcs[2] + o.height_m + margin_m:
+                return True
+    poles = [(x, y) for x in scene.poles.x_m for y in scene.poles.y_m]
+    poles += [(c.foot_gcs[0], c.foot_gcs[1]) for c in scene.check_poles]
+    top = max(scene.poles.marker_heights_m, default=0.0) + margin_m
+    return any(np.hypot(X[0] - x, X[1] - y) <= margin_m and X[2] <= top for x, y in poles)
+
+
+def _clearance_ids(rig: Rig) -> set[int]:
+    return {a.id for a in _alarms(rig, kind="clearance")}
 
 
 # ---------------------------------------------------------------- device faults

@@ -118,7 +118,7 @@ logger = logging.getLogger(__name__)
 # runs only when the view's pre-processing is on).
 STAGES: tuple[str, ...] = (
     *("ptz", "capture", "preprocess", "registration", "detection"),
-    *("measurement", "rules", "snapshot", "storage"),
+    *("measurement", "rules", "confirmation", "snapshot", "storage"),
 )
 _MAX_FAULT_TEXT = 2000
 FOOTPRINT_POINTS = 64  # per open alarm: about a dozen cycles of an object's points
@@ -184,6 +184,26 @@ class Preprocessed:
 
 
 @dataclass(frozen=True)
+class ConfirmParams:
+    """A new clearance alarm from an automatic detector is confirmed on a second pair.
+
+    Rain, snow, insects and birds are in one pair and gone from the next: drops near the
+    lens are bright streaks that differ between the cameras, and dense stereo pairs some of
+    them into "objects" near the conductors (critical alarms from light rain, without this).
+    An object that stands is found again where it was: a measured point of the second pair
+    within `max_gcs_m` (or `sigma_k` combined sigmas) in GCS and `max_left_px` in the left
+    image. Only new alarms are confirmed (an open alarm's object was, when it opened), and
+    only candidates of the detectors re-run (operator and ML flags are not).
+    """
+
+    delay_s: float = 0.15  # the second pair is grabbed at least this long after the first
+    max_gcs_m: float = 1.0
+    sigma_k: float = 3.0
+    max_left_px: float = 12.0
+    detectors: tuple[str, ...] = ("stereo", "baseline")
+
+
+@dataclass(frozen=True)
 class CycleParams:
     """Tunables of one cycle; the defaults suit the DS-2DE4220IW-D pair at zoom 3."""
 
@@ -208,6 +228,8 @@ class CycleParams:
     # The calibration's relative orientation updated on its reference pair when it is loaded
     # (monitoring.orientation); None: used as stored.
     orientation: ReferenceOrientationParams | None = ReferenceOrientationParams()
+    # New alarms confirmed on a second pair (rain and the like); None: not confirmed.
+    confirm: ConfirmParams | None = ConfirmParams()
 
     def __post_init__(self) -> None:
         positive = {
@@ -400,6 +422,15 @@ def _now() -> datetime:
 
 def _pose_dict(p: PTZPosition) -> dict[str, float]:
     return {"pan_deg": p.pan_deg, "tilt_deg": p.tilt_deg, "zoom": p.zoom}
+
+
+def _same_point(a: Measured, b: Measured, c: ConfirmParams) -> bool:
+    """b measures the point a does: near in GCS (metres, or combined sigmas) and in the left
+    image."""
+    d_gcs = float(np.linalg.norm(np.subtract(a.obj.X_gcs, b.obj.X_gcs)))
+    sigma = float(np.linalg.norm(np.hypot(a.sigma_gcs_m, b.sigma_gcs_m)))
+    d_px = float(np.hypot(*np.subtract(a.uv_left, b.uv_left)))
+    return d_gcs <= max(c.max_gcs_m, c.sigma_k * sigma) and d_px <= c.max_left_px
 
 
 class _Run:
@@ -679,6 +710,66 @@ class _Run:
             bound=(p.rules.max_sigma_m, p.rules.bound_sigmas),
         )
 
+    def needs_confirmation(self) -> bool:
+        """A new clearance alarm stands on candidates of a detector the confirmation re-runs."""
+        c = self.params.confirm
+        if c is None or self.result is None or self.pair is None or self.calibration is None:
+            return False
+        return any(d.fingerprint not in self.known for d in self.result.alarming) and any(
+            m.candidate.source in c.detectors for m in self.measured
+        )
+
+    def confirm(self, active: ActiveCalibration) -> None:
+        """Grab a second pair, detect and measure again with the re-run detectors; the
+        first pair's measurements of those detectors that are not found again go to
+        not_measured ("transient"), and the rules decide anew."""
+        c, p = self.params.confirm, self.params
+        assert c is not None and self.pair is not None and self.calibration is not None
+        first_mono = max(self.pair.left.t_mono, self.pair.right.t_mono)
+        mine = [m for m in self.measured if m.candidate.source in c.detectors]
+        try:
+            second = self.ctx.grabber.grab_pair(
+                first_mono + c.delay_s, max_skew_s=p.max_skew_s, timeout_s=p.grab_timeout_s
+            )
+        except CaptureError as exc:
+            self._unconfirmed(mine, f"not confirmed: no second pair ({exc})")
+            return
+        view = self.ctx.view
+        inp = DetectionInput(
+            self.name, second, self.calibration, active.references, self.R_delta,
+            view.corridor_near_m, view.corridor_far_m,
+        )  # fmt: skip
+        rerun = [d for d in self.ctx.detectors if d.name in c.detectors]
+        again, _ = run_detectors(rerun, inp)
+        saved = (self.candidates, self.measured, self.not_measured)
+        self.candidates = again
+        self.measure(second, self.calibration)
+        seen = self.measured
+        self.candidates, self.measured, self.not_measured = saved
+        dt = max(second.left.t_mono, second.right.t_mono) - first_mono
+        gone = [m for m in mine if not any(_same_point(m, n, c) for n in seen)]
+        self._unconfirmed(
+            gone,
+            f"transient: not found again in a pair {dt:.2f} s later (rain, snow, a bird?)",
+        )
+        logger.info(
+            "view %s: confirmation on a pair %.2f s later: %d of %d measured points found "
+            "again (%d measured in it)",
+            self.name, dt, len(mine) - len(gone), len(mine), len(seen),
+        )  # fmt: skip
+        self.rules()
+
+    def _unconfirmed(self, gone: list[Measured], reason: str) -> None:
+        """Move measurements to not_measured with the reason (they then hold open alarms)."""
+        if not gone:
+            return
+        ids = {id(m) for m in gone}
+        self.measured = [m for m in self.measured if id(m) not in ids]
+        self.not_measured += [
+            NotMeasured(m.candidate, m.uv_left, "confirmation", reason) for m in gone
+        ]
+        logger.warning("view %s: %d measured points %s", self.name, len(gone), reason)
+
     def rules(self) -> None:
         """The alarm decisions (device decisions only when faulted)."""
         if not self.faults:
@@ -781,6 +872,9 @@ class _Run:
             self.acquire(self.active)
         with self.stage("rules"):
             self.rules()
+        if self.active is not None and self.needs_confirmation():
+            with self.stage("confirmation"):
+                self.confirm(self.active)
         assert self.result is not None
         if self.result.alarming:
             with self.stage("snapshot"):

@@ -27,6 +27,7 @@ from towerwatch.sim.ptz_model import SimPreset, SimulatedPTZ
 from towerwatch.sim.render import Renderer, camera_key
 from towerwatch.sim.rtsp_server import RtspServer
 from towerwatch.sim.scene import CameraSpec, Obstacle, Scene
+from towerwatch.sim.weather import rain
 
 logger = logging.getLogger(__name__)
 
@@ -124,7 +125,13 @@ class SimulatedCamera:
         )
 
     def frame(self) -> NDArray[np.uint8]:
-        """The picture the dome sees now (BGR).
+        """The picture the dome sees now (BGR), in rain when the weather switch is on."""
+        image = self._scene_frame()
+        drops = self.faults.rain_drops
+        return rain(image, self._rng, drops) if drops > 0 else image
+
+    def _scene_frame(self) -> NDArray[np.uint8]:
+        """The rendered picture of the scene at the head's pose (BGR).
 
         A rest pose's first full frame is painted on a worker thread (about 1 s, 8-25 s on two
         loaded cores) and the stream waits for it, as a dome's first frame after a move is

@@ -20,6 +20,7 @@ class Faults:
     preset_drift_deg: tuple[float, float] = (0.0, 0.0)  # added to every preset landing
     clock_offset_s: float = 0.0  # the camera's clock runs this far from UTC
     stale_move_status: bool = True  # like Hikvision: MoveStatus stays IDLE during a goto
+    rain_drops: int = 0  # weather: streaks of rain over every frame (400 light, 2500 heavy)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def update(self, changes: dict[str, Any]) -> None:
