@@ -15,7 +15,7 @@ def test_rain_washes_the_scene_and_streaks_it_anew_each_frame() -> None:
     assert a.shape == scene.shape and a.dtype == np.uint8
     # Contrast falls (spray), bright streaks stand out, and no two frames agree.
     assert np.std(a.astype(float)) < np.std(scene.astype(float))
-    flat = np.full((360, 640, 3), 120, np.uint8)  # spray lifts it by 3 levels; streaks by 20-70
+    flat = np.full((360, 640, 3), 120, np.uint8)  # spray lifts it a little; streaks by 20-70
     streaked = rain(flat, np.random.default_rng(1), 40).astype(float) > 138
     assert 0.005 < np.mean(streaked) < 0.2
     other = rain(flat, np.random.default_rng(2), 40).astype(float) > 138
