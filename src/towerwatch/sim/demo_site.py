@@ -52,9 +52,9 @@ def demo_config(
             "ptz_protocol": protocol,  # one dome over each protocol
             # where the dome hangs, as staff would tape it: nominal cameras for proposals
             "mount": {
-                "position_gcs": [float(v) for v in pair.cameras[side].spec.position_gcs],
-                "pan_zero_deg": float(pair.cameras[side].spec.pan_zero_deg),
-                "roll_deg": float(pair.cameras[side].spec.roll_deg),
+                "position_gcs": [float(v) for v in getattr(scene, side).position_gcs],
+                "pan_zero_deg": float(getattr(scene, side).pan_zero_deg),
+                "roll_deg": float(getattr(scene, side).roll_deg),
             },
         }
     return {
