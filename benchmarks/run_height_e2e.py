@@ -65,6 +65,7 @@ from towerwatch.geometry.errors import GeometryError  # noqa: E402
 from towerwatch.geometry.resection import ResectionOptions  # noqa: E402
 from towerwatch.geometry.survey import SurveyPoint  # noqa: E402
 from towerwatch.geometry.triangulation import triangulate  # noqa: E402
+from towerwatch.monitoring.box_top import pair_top  # noqa: E402
 from towerwatch.reproduce import paper  # noqa: E402
 from towerwatch.sim.observe import pole_markers, true_cameras  # noqa: E402
 from towerwatch.sim.render import Renderer  # noqa: E402
@@ -72,7 +73,7 @@ from towerwatch.sim.scene import Obstacle, Scene, load_scene  # noqa: E402
 from towerwatch.vision.change import changed_regions  # noqa: E402
 from towerwatch.vision.epipolar import match_along_epipolar  # noqa: E402
 from towerwatch.vision.markers import ProposedSurvey, propose_survey  # noqa: E402
-from towerwatch.vision.silhouette import SilhouetteTop, silhouette_top  # noqa: E402
+from towerwatch.vision.silhouette import SilhouetteTop  # noqa: E402
 
 Array = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -199,12 +200,6 @@ def calibrate_from_frames(
 # the image slope of the GCS vertical there
 
 
-def vertical_slope(cam: Camera, X_gcs: Array) -> float:
-    """du/dv of the GCS vertical through X in the camera's image."""
-    a, b = project(cam, np.array([X_gcs, X_gcs - np.array([0.0, 0.0, 1.0])]))
-    return float((b[0] - a[0]) / (b[1] - a[1]))
-
-
 # ---------------------------------------------------------------------------------------------
 # Step 3: one-point height
 
@@ -225,7 +220,8 @@ def measure_top(
     references: tuple[Image, Image],
     currents: tuple[Image, Image],
 ) -> TopHeight:
-    """Find the object (largest change), its silhouette tops, and its one-point height (GCS)."""
+    """Find the object (largest change), its silhouette tops, and its one-point height (GCS):
+    the daemon's `monitoring.box_top.pair_top` on the largest changed region of each image."""
     regions = []
     sides = zip(references, currents, (cal.left, cal.right), ("left", "right"), strict=True)
     for ref, cur, cam, side in sides:
@@ -233,35 +229,8 @@ def measure_top(
         if not found:
             raise ValueError(f"{side} image: nothing changed against the reference")
         regions.append(found[0])
-    rough = triangulate(cal, [regions[0].top_uv], [regions[1].top_uv], 1.0).X[0]
-    slopes = [vertical_slope(cam, rough) for cam in (cal.left, cal.right)]
-    # one blur for the pair: the median of free fits, then every boundary refitted with it
-    free = [
-        silhouette_top(ref, cur, reg, s)
-        for ref, cur, reg, s in zip(references, currents, regions, slopes, strict=True)
-    ]
-    blur = float(np.median([b for t in free for b in t.blur_px]))
-    tops = tuple(
-        silhouette_top(ref, cur, reg, s, blur)
-        for ref, cur, reg, s in zip(references, currents, regions, slopes, strict=True)
-    )
-    which = ("left", "right")
-    rec = triangulate(
-        cal,
-        [tops[0].corner(c) for c in which],
-        [tops[1].corner(c) for c in which],
-        POINT_SIGMA_PX,
-    )
-    C = cal.left.center_gcs
-    ranges = np.linalg.norm(rec.X[:, :2] - C[:2], axis=1)
-    k = int(np.argmax(ranges))  # the farther corner point
-    return TopHeight(
-        float(rec.X[k, 2]),
-        which[k],
-        {c: float(rec.X[i, 2]) for i, c in enumerate(which)},
-        rec.X[k].copy(),
-        (tops[0], tops[1]),
-    )
+    top = pair_top(cal, references, currents, (regions[0], regions[1]), POINT_SIGMA_PX)
+    return TopHeight(top.heights_m[top.corner], top.corner, top.heights_m, top.X_gcs, top.tops)
 
 
 # ---------------------------------------------------------------------------------------------

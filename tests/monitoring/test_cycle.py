@@ -327,6 +327,38 @@ def test_flagged_points_on_a_tree_top_are_measured_against_the_truth_or_not_at_a
     _clear_all(rig, active)
 
 
+def test_a_flagged_box_is_measured_at_its_objects_silhouette_top(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    """An operator boxes a person (the paper's 1.72 m obstacle) on open ground 78 m out: the
+    cycle measures the silhouette's top corner, not the box's top centre. A box on empty
+    ground is not measured, with the reason."""
+    person = Obstacle("person", (2.0, 78.0, 0.0), 1.72, kind="person", width_m=0.5)
+    rig.sim.put_obstacle(person)
+    try:
+        rig.flush_frames()
+        cam = _true_camera(rig)
+        corners = np.array(
+            [[2.0 + dx, 78.0 + dy, z] for dx in (-0.4, 0.4) for dy in (-0.4, 0.4) for z in (0, 1.8)]
+        )
+        uv = project(cam, corners)
+        box = (*uv.min(axis=0) - 6.0, *uv.max(axis=0) + 6.0)
+        rig.flagged.flag(Candidate(box_left=box, object_class="person", source="operator"))
+        empty = (box[0] + 300.0, box[1], box[2] + 300.0, box[3])  # the same size, 300 px right
+        rig.flagged.flag(Candidate(box_left=empty, object_class="person", source="operator"))
+        out = run_cycle(rig.context(), active)
+    finally:
+        rig.sim.remove_obstacle("person")
+        rig.flush_frames()
+    assert len(out.measured) == 1, [(nm.uv_left, nm.reason) for nm in out.not_measured]
+    (m,) = out.measured
+    assert m.candidate.source == "operator" and m.uv_left != (0.5 * (box[0] + box[2]), box[1])
+    assert abs(m.obj.X_gcs[2] - 1.72) <= 0.1 + 3 * m.sigma_gcs_m[2], (m.obj.X_gcs, m.sigma_gcs_m)
+    assert np.hypot(m.obj.X_gcs[0] - 2.0, m.obj.X_gcs[1] - 78.0) < 0.5 + 3 * max(m.sigma_gcs_m)
+    (nm,) = out.not_measured
+    assert nm.reason == "flagged box: nothing in it differs from the reference frame"
+
+
 def test_a_point_found_in_both_images_is_triangulated_without_matching(
     rig: Rig, active: ActiveCalibration
 ) -> None:

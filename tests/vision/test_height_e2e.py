@@ -23,6 +23,7 @@ import run_height_e2e as e2e  # noqa: E402
 from towerwatch.geometry.calibration import StereoCalibration  # noqa: E402
 from towerwatch.sim.scene import load_scene  # noqa: E402
 from towerwatch.vision.change import ChangedRegion, changed_regions  # noqa: E402
+from towerwatch.vision.silhouette import silhouette_top  # noqa: E402
 
 TRUTH_M = e2e.TRUE_HEIGHT_M
 
@@ -102,4 +103,4 @@ def test_top_at_the_image_edge_is_refused(frames: e2e.SiteFrames) -> None:
     region = changed_regions(ref, cur, frames.cameras[0].K, np.eye(3))[0]
     moved = ChangedRegion(region.bbox_px, region.area_px, (10.0, 5.0), region.mask)
     with pytest.raises(ValueError, match="too near the image edge"):
-        e2e.silhouette_top(ref, cur, moved, 0.0)
+        silhouette_top(ref, cur, moved, 0.0)

@@ -69,6 +69,7 @@ from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.relative_orientation import RelativeOrientation
 from towerwatch.geometry.survey import SIDES, Side
+from towerwatch.monitoring.box_top import box_top
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.monitoring.measure import (
     Measured,
@@ -690,7 +691,13 @@ class _Run:
             view.corridor_near_m,
             view.corridor_far_m,
         )
-        self.candidates, self.detector_errors = run_detectors(self.ctx.detectors, inp)
+        found, self.detector_errors = run_detectors(self.ctx.detectors, inp)
+        depths = depth_range_m(view.corridor_near_m, view.corridor_far_m)
+        # a box without a point: its object's silhouette top (monitoring.box_top)
+        self.candidates = [
+            box_top(c, inp, depths) if c.box_left is not None and c.uv_left is None else c
+            for c in found
+        ]
 
     def measure(self, pair: FramePair, cal: StereoCalibration) -> None:
         """Match, triangulate and measure the candidates."""
