@@ -12,6 +12,7 @@ position 0.78 %; over ten seeds 0.35-0.68 %, worst single position 1.81 %.
 from __future__ import annotations
 
 import sys
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,14 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import run_height_e2e as e2e  # noqa: E402
 
+from towerwatch.capture.pair import FramePair  # noqa: E402
+from towerwatch.capture.registration import ReferenceFrame  # noqa: E402
+from towerwatch.capture.rtsp_reader import Frame  # noqa: E402
 from towerwatch.geometry.calibration import StereoCalibration  # noqa: E402
+from towerwatch.geometry.camera import project  # noqa: E402
+from towerwatch.geometry.triangulation import triangulate  # noqa: E402
+from towerwatch.monitoring.box_top import box_top  # noqa: E402
+from towerwatch.monitoring.detector import Candidate, DetectionInput  # noqa: E402
 from towerwatch.sim.scene import load_scene  # noqa: E402
 from towerwatch.vision.change import ChangedRegion, changed_regions  # noqa: E402
 from towerwatch.vision.silhouette import silhouette_top  # noqa: E402
@@ -104,3 +112,38 @@ def test_top_at_the_image_edge_is_refused(frames: e2e.SiteFrames) -> None:
     moved = ChangedRegion(region.bbox_px, region.area_px, (10.0, 5.0), region.mask)
     with pytest.raises(ValueError, match="too near the image edge"):
         silhouette_top(ref, cur, moved, 0.0)
+
+
+def test_a_box_around_the_obstacle_is_measured_at_its_silhouette_top(
+    frames: e2e.SiteFrames, run: dict
+) -> None:
+    """The daemon's flagged-box path (`monitoring.box_top`) on the paper site: a box around
+    each of three obstacle positions gives the height the benchmark measures; a box beside
+    it is not measured."""
+    cal = run["calibration"].cal
+    rng = np.random.default_rng(11)
+    refs = frames.noisy(frames.empty, rng)
+    references = {
+        s: ReferenceFrame(s, cal.camera(s), refs[k]) for k, s in enumerate(("left", "right"))
+    }
+    for k in (0, 4, 8):
+        ob = frames.scene.obstacles[k]
+        cur = frames.noisy(frames.positions[k], rng)
+        now = datetime.now(UTC)
+        pair = FramePair(
+            Frame(cur[0], 1.0, now, 1, "left"), Frame(cur[1], 1.0, now, 1, "right"), 0.0
+        )
+        inp = DetectionInput("paper", pair, cal, references, {}, 20.0, 200.0)
+        x, y, _ = ob.foot_gcs
+        corners = np.array(
+            [[x + a, y + b, z] for a in (-0.5, 0.5) for b in (-0.5, 0.5) for z in (0.0, 2.0)]
+        )
+        uv = project(cal.left, corners)
+        box = (*(uv.min(axis=0) - 5.0), *(uv.max(axis=0) + 5.0))
+        got = box_top(Candidate(box_left=box, source="operator"), inp, (15.0, 200.0))
+        assert got.unmeasured is None and got.uv_right is not None, got.unmeasured
+        X = triangulate(cal, [got.uv_left], [got.uv_right], 0.1).X[0]
+        assert abs(X[2] - TRUTH_M) / TRUTH_M < 0.025, (ob.name, X)
+        beside = (box[0] - 400.0, box[1], box[2] - 400.0, box[3])
+        miss = box_top(Candidate(box_left=beside, source="operator"), inp, (15.0, 200.0))
+        assert miss.unmeasured == "flagged box: nothing in it differs from the reference frame"
