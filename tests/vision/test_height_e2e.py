@@ -27,7 +27,7 @@ from towerwatch.capture.rtsp_reader import Frame  # noqa: E402
 from towerwatch.geometry.calibration import StereoCalibration  # noqa: E402
 from towerwatch.geometry.camera import project  # noqa: E402
 from towerwatch.geometry.triangulation import triangulate  # noqa: E402
-from towerwatch.monitoring.box_top import box_top  # noqa: E402
+from towerwatch.monitoring.box_top import box_top, pair_changes  # noqa: E402
 from towerwatch.monitoring.detector import Candidate, DetectionInput  # noqa: E402
 from towerwatch.sim.scene import load_scene  # noqa: E402
 from towerwatch.vision.change import ChangedRegion, changed_regions  # noqa: E402
@@ -140,10 +140,11 @@ def test_a_box_around_the_obstacle_is_measured_at_its_silhouette_top(
         )
         uv = project(cal.left, corners)
         box = (*(uv.min(axis=0) - 5.0), *(uv.max(axis=0) + 5.0))
-        got = box_top(Candidate(box_left=box, source="operator"), inp, (15.0, 200.0))
+        changes = pair_changes(inp)
+        got = box_top(Candidate(box_left=box, source="operator"), inp, (15.0, 200.0), changes)
         assert got.unmeasured is None and got.uv_right is not None, got.unmeasured
         X = triangulate(cal, [got.uv_left], [got.uv_right], 0.1).X[0]
         assert abs(X[2] - TRUTH_M) / TRUTH_M < 0.025, (ob.name, X)
         beside = (box[0] - 400.0, box[1], box[2] - 400.0, box[3])
-        miss = box_top(Candidate(box_left=beside, source="operator"), inp, (15.0, 200.0))
+        miss = box_top(Candidate(box_left=beside, source="operator"), inp, (15.0, 200.0), changes)
         assert miss.unmeasured == "flagged box: nothing in it differs from the reference frame"

@@ -125,10 +125,59 @@ def _registered(reference: Image, K: Array, R_delta: Array) -> Image:
     return np.asarray(cv2.warpPerspective(reference, H, (w, h), flags=cv2.INTER_LINEAR))
 
 
+@dataclass(frozen=True, eq=False)
+class PairChanges:
+    """What a cycle's boxes share: each image's changed regions against its reference, and
+    the references registered to the capture (computed once, not once per box)."""
+
+    regions: tuple[list[ChangedRegion], list[ChangedRegion]]
+    references: tuple[Image, Image]
+
+
+def pair_changes(inp: DetectionInput) -> PairChanges:
+    """The changed regions and registered references of the capture; ValueError when the
+    frames cannot be compared."""
+    eye = np.eye(3)
+    R = {side: inp.R_delta.get(side, eye) for side in SIDES}
+    images = (inp.pair.left.image, inp.pair.right.image)
+    refs = [inp.references[side] for side in SIDES]
+    regions = [
+        changed_regions(ref.image, images[k], inp.calibration.camera(side).K, R[side])
+        for k, (side, ref) in enumerate(zip(SIDES, refs, strict=True))
+    ]
+    registered = [
+        _registered(ref.image, ref.camera.K, R[side]) for side, ref in zip(SIDES, refs, strict=True)
+    ]
+    return PairChanges((regions[0], regions[1]), (registered[0], registered[1]))
+
+
+def box_tops(
+    cands: list[Candidate], inp: DetectionInput, depth_range_m: tuple[float, float]
+) -> list[Candidate]:
+    """Each box without a point given its silhouette top (`box_top`), the others as they are;
+    the capture's changes are computed once, and only when there is a box."""
+    if not any(c.box_left is not None and c.uv_left is None for c in cands):
+        return cands
+    try:
+        changes: PairChanges | str = pair_changes(inp)
+    except ValueError as exc:
+        changes = f"frames unusable ({exc})"
+    out = []
+    for c in cands:
+        if c.box_left is None or c.uv_left is not None:
+            out.append(c)
+        elif isinstance(changes, str):
+            out.append(dataclasses.replace(c, unmeasured=f"flagged box: {changes}"))
+        else:
+            out.append(box_top(c, inp, depth_range_m, changes))
+    return out
+
+
 def box_top(
     cand: Candidate,
     inp: DetectionInput,
     depth_range_m: tuple[float, float],
+    changes: PairChanges,
     params: BoxTopParams | None = None,
 ) -> Candidate:
     """`cand` (a box, no point) with its object's silhouette top in both images, or marked
@@ -137,24 +186,12 @@ def box_top(
     box = cand.box_left
     assert box is not None
     cal = inp.calibration
-    eye = np.eye(3)
-    R = {side: inp.R_delta.get(side, eye) for side in SIDES}
     images = (inp.pair.left.image, inp.pair.right.image)
-    refs = tuple(
-        _registered(inp.references[side].image, inp.references[side].camera.K, R[side])
-        for side in SIDES
-    )
 
     def unmeasured(reason: str) -> Candidate:
         return dataclasses.replace(cand, unmeasured=f"flagged box: {reason}")
 
-    try:
-        found = [
-            changed_regions(inp.references[side].image, images[k], cal.camera(side).K, R[side])
-            for k, side in enumerate(SIDES)
-        ]
-    except ValueError as exc:
-        return unmeasured(f"frames unusable ({exc})")
+    found = changes.regions
     left = max(found[0], key=lambda r: _cover(r, box), default=None)
     if left is None or _cover(left, box) < p.min_cover:
         return unmeasured("nothing in it differs from the reference frame")
@@ -163,7 +200,7 @@ def box_top(
     if right is None or _across_px(curve, right.top_uv) > p.max_across_px:
         return unmeasured("no changed region in the right image on its top's epipolar curve")
     try:
-        top = pair_top(cal, (refs[0], refs[1]), images, (left, right), p.sigma_px)
+        top = pair_top(cal, changes.references, images, (left, right), p.sigma_px)
     except ValueError as exc:  # SilhouetteRefused, InputError
         return unmeasured(f"no trustworthy silhouette top ({exc})")
     return dataclasses.replace(  # a point now; the box stays as its object's region

@@ -69,7 +69,7 @@ from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.errors import InputError
 from towerwatch.geometry.relative_orientation import RelativeOrientation
 from towerwatch.geometry.survey import SIDES, Side
-from towerwatch.monitoring.box_top import box_top
+from towerwatch.monitoring.box_top import box_tops
 from towerwatch.monitoring.detector import Candidate, DetectionInput, Detector
 from towerwatch.monitoring.measure import (
     Measured,
@@ -694,10 +694,7 @@ class _Run:
         found, self.detector_errors = run_detectors(self.ctx.detectors, inp)
         depths = depth_range_m(view.corridor_near_m, view.corridor_far_m)
         # a box without a point: its object's silhouette top (monitoring.box_top)
-        self.candidates = [
-            box_top(c, inp, depths) if c.box_left is not None and c.uv_left is None else c
-            for c in found
-        ]
+        self.candidates = box_tops(found, inp, depths)
 
     def measure(self, pair: FramePair, cal: StereoCalibration) -> None:
         """Match, triangulate and measure the candidates."""
