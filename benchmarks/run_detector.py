@@ -57,7 +57,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from machine import machine  # noqa: E402
 
 from towerwatch.capture.pair import FramePair  # noqa: E402
-from towerwatch.capture.registration import CameraMoved, ReferenceFrame, reregister  # noqa: E402
+from towerwatch.capture.registration import (  # noqa: E402
+    CameraMoved,
+    ReferenceFrame,
+    ViewObscured,
+    reregister,
+)
 from towerwatch.capture.rtsp_reader import Frame  # noqa: E402
 from towerwatch.config.models import ThresholdsConfig, default_threshold_tree  # noqa: E402
 from towerwatch.devices.base import PTZPosition  # noqa: E402
@@ -731,7 +736,11 @@ def bench_false_alarms_real(
                 regs[s] = reregister(refs[s], imgs[s])
             except CameraMoved as exc:
                 moved.append((s, exc.reason, exc.residual_px))
-        if moved:  # the daemon raises a camera_moved device alarm (warning) and measures nothing
+            except ViewObscured as exc:  # not a device alarm in the daemon, but nothing measured
+                moved.append((s, f"obscured: {exc.reason}", math.nan))
+        # refused: the daemon measures nothing (a camera_moved device alarm, or a
+        # not_measured cycle when obscured); both are counted here as camera_moved
+        if moved:
             counts["camera_moved"] += 1
             moved_log.append((c, moved))
             cycle_s.append(time.perf_counter() - t0)

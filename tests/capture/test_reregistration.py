@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -12,8 +10,10 @@ from towerwatch.capture.errors import CaptureError
 from towerwatch.capture.registration import (
     CameraMoved,
     ReferenceFrame,
+    ViewObscured,
     corrected_camera,
     corrected_pair,
+    reregister,
 )
 from towerwatch.devices.base import PTZPosition
 from towerwatch.geometry.camera import Camera
@@ -21,6 +21,7 @@ from towerwatch.geometry.ptz import angle_between_rotations_deg
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import CameraSpec, Scene, load_scene
+from towerwatch.sim.weather import fog, rain
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +77,37 @@ def test_a_camera_that_moved_raises_with_its_name_angle_and_residual(
     assert "left" in str(e) and "1.5" in str(e) and "camera moved" in e.reason
 
 
-def test_a_blank_frame_raises_with_unknown_angle(renderer: Renderer, demo: Scene) -> None:
+def test_a_blank_frame_is_obscured_not_moved(renderer: Renderer, demo: Scene) -> None:
+    """A blank picture shows nothing that says the camera moved: it cannot be measured."""
     ref = _reference(renderer, "right", demo.right)
     blank = np.full_like(ref.image, 90)
-    with pytest.raises(CameraMoved, match="right: .*unknown") as err:
+    with pytest.raises(ViewObscured, match="right: view obscured.*no structure") as err:
         corrected_camera(ref, blank)
-    assert math.isnan(err.value.angle_deg)
+    assert isinstance(err.value, CaptureError) and err.value.check.flat
+    assert "tracked" in err.value.reason
+
+
+@pytest.mark.parametrize("weather", ["rain", "fog"])
+def test_weather_that_defeats_registration_is_obscured_with_the_reason(
+    renderer: Renderer, demo: Scene, weather: str
+) -> None:
+    ref = _reference(renderer, "left", demo.left)
+    rng = np.random.default_rng(4)
+    cur = _frame(renderer, _at(demo.left, 0.04, 0.02), 5)
+    cur = rain(cur, rng, 2500) if weather == "rain" else fog(cur, rng, 0.8)
+    with pytest.raises(ViewObscured, match="left: view obscured.*in place but hidden") as err:
+        reregister(ref, cur)
+    assert err.value.check.in_place and err.value.check.zncc >= 0.4
+
+
+def test_a_camera_that_moved_in_the_rain_is_still_camera_moved(
+    renderer: Renderer, demo: Scene
+) -> None:
+    """Rain also defeats the fine registration of a knocked camera; the coarse view shows
+    the move, so the refusal stays CameraMoved, with both reasons."""
+    ref = _reference(renderer, "left", demo.left)
+    cur = rain(_frame(renderer, _at(demo.left, 1.2, 0.0), 6), np.random.default_rng(7), 2500)
+    with pytest.raises(CameraMoved) as err:
+        reregister(ref, cur)
+    reason = err.value.reason
+    assert "does not match its reference" in reason or "exceeds" in reason, reason

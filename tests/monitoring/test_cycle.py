@@ -614,13 +614,14 @@ def test_rain_raises_no_clearance_alarm(rig: Rig, active: ActiveCalibration, dro
             assert _stands_at(rig.scene, X, sigma), (m.uv_left, m.obj.X_gcs, sigma)
     # The confirmation dropped what rain made (without it, light rain raised critical
     # alarms near the conductors), or the stereo detector refused the frames.
-    # Heavy rain can also leave too few corners to register a frame: that is reported as
-    # camera_moved (a device fault, nothing measured), which rain does not deserve; known.
+    # Heavy rain can also leave too few corners to register a frame: the view is in place
+    # but hidden, so nothing is measured and no device alarm opens (it was camera_moved).
     dropped = [nm for out in outs for nm in out.not_measured if nm.stage == "confirmation"]
     refused = [out for out in outs if "stereo" in out.detector_errors]
-    unregistered = [out for out in outs if out.outcome == "device_fault"]
-    assert all({f.code for f in out.faults} == {"camera_moved"} for out in unregistered)
-    assert dropped or refused or (drops > 1000 and unregistered), [out.fault for out in outs]
+    hidden = [out for out in outs if out.obscured]
+    assert all(out.outcome != "device_fault" for out in outs), [out.fault for out in outs]
+    assert all(out.outcome == "not_measured" and not out.measured for out in hidden)
+    assert dropped or refused or (drops > 1000 and hidden), [out.fault for out in outs]
     assert all("transient" in nm.reason for nm in dropped)
     # Leave no alarm open: the baseline detector, against references that hold T3, sees
     # nothing, and what stood there dry resolves.
@@ -728,6 +729,42 @@ def test_a_view_that_no_longer_matches_its_reference_is_camera_moved(
     out = run_cycle(rig.context(), replace(active, references=refs))
     assert [(f.code, f.camera) for f in out.faults] == [("camera_moved", "right")]
     assert "registration" in out.stage_timings_s and "detection" not in out.stage_timings_s
+    _clear_all(rig, active)
+
+
+def test_fog_is_not_measured_holds_open_alarms_and_is_no_device_fault(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    """Fog hides the corners registration needs (the view has not moved): the cycle measures
+    nothing and says why, opens no device alarm, counts no clear cycle for an open clearance
+    alarm, and does not resolve an open camera_moved (it cannot show the pose is back)."""
+    run_cycle(rig.context(detectors=[_tree_alarm()]), active)
+    (open_alarm,) = _alarms(rig, kind="clearance", active=True)
+    rig.sim.cameras["left"].faults.update({"preset_drift_deg": (1.0, 0.0)})
+    try:
+        moved = run_cycle(rig.context(params=replace(FAST, move_timeout_s=3.0)), active)
+    finally:
+        rig.sim.cameras["left"].faults.update({"preset_drift_deg": (0.0, 0.0)})
+    assert [f.code for f in moved.faults] == ["camera_moved"]
+    params = replace(FAST, resolve_after_n=1)
+    for side in ("left", "right"):
+        rig.sim.cameras[side].faults.update({"fog_density": 0.85})
+    try:
+        rig.flush_frames()
+        out = run_cycle(rig.context(detectors=[_tree_alarm()], params=params), active)
+    finally:
+        for side in ("left", "right"):
+            rig.sim.cameras[side].faults.update({"fog_density": 0.0})
+        rig.flush_frames()
+    assert out.outcome == "not_measured" and out.faults == () and out.measured == ()
+    assert set(out.obscured) == {"left", "right"}, out.fault
+    assert all("in place but hidden" in why for why in out.obscured.values())
+    assert "detection" not in out.stage_timings_s
+    row = _cycle_row(rig, out.cycle_id)
+    assert row.outcome == "not_measured" and "view obscured" in (row.fault or "")
+    (still,) = _alarms(rig, kind="clearance", active=True)
+    assert still.id == open_alarm.id and still.clear_cycles == 0
+    assert _open_device_codes(rig) == {"camera_moved"}  # not shown back on its pose
     _clear_all(rig, active)
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from towerwatch.sim.weather import rain
+from towerwatch.sim.faults import Faults
+from towerwatch.sim.weather import FOG_GREY, fog, rain
 
 
 def test_rain_washes_the_scene_and_streaks_it_anew_each_frame() -> None:
@@ -32,3 +33,22 @@ def test_no_rain_is_only_sensor_noise_and_negative_rain_is_refused() -> None:
     assert abs(float(dry.mean()) - 120.0) < 0.5 and float(dry.std()) < 4.0
     with pytest.raises(ValueError, match="drops"):
         rain(scene, np.random.default_rng(0), -1)
+
+
+def test_fog_veils_the_scene_by_its_density_and_bad_densities_are_refused() -> None:
+    scene = np.tile(np.linspace(0, 255, 640, dtype=np.uint8), (360, 1))[..., None].repeat(3, 2)
+    rng = np.random.default_rng(3)
+    for density in (0.0, 0.5, 0.9):
+        veiled = fog(scene, rng, density).astype(float)
+        # the scene's contrast shrinks by 1 - density; the veil pulls it to the fog's grey
+        ratio = np.std(veiled[..., 0].mean(axis=0)) / np.std(scene[..., 0].mean(axis=0))
+        assert ratio == pytest.approx(1.0 - density, abs=0.02)
+    assert abs(float(fog(scene, rng, 1.0).mean()) - FOG_GREY) < 1.0
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="fog density"):
+            fog(scene, rng, bad)
+    faults = Faults()
+    with pytest.raises(ValueError, match="fog_density"):
+        faults.update({"fog_density": 2.0})
+    faults.update({"fog_density": 0.4})
+    assert faults.snapshot()["fog_density"] == 0.4

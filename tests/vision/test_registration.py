@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -17,10 +18,13 @@ from towerwatch.sim.observe import pole_markers
 from towerwatch.sim.optics import camera_at, preset_position
 from towerwatch.sim.render import Renderer
 from towerwatch.sim.scene import CameraSpec, Scene, load_scene
+from towerwatch.sim.weather import fog, rain
 from towerwatch.vision.registration import (
     RegistrationParams,
+    check_overview,
     correct_extrinsics,
     estimate_rotation,
+    prepare_reference,
     rotation_homography,
 )
 
@@ -188,7 +192,7 @@ def test_a_large_unknown_change_is_refused_with_its_size(
     ref_cam, ref_img = reference
     cur = renderer.render(_offset(spec, 2.0, -0.5), np.random.default_rng(8))
     reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
-    assert not reg.ok
+    assert not reg.ok and reg.moved
     assert "camera moved" in reg.reason
     assert reg.angle_deg == pytest.approx(math.hypot(2.0, 0.5), abs=0.05)
 
@@ -199,7 +203,7 @@ def test_another_view_altogether_is_refused(
     ref_cam, ref_img = reference
     cur = renderer.render(_offset(spec, 35.0, 2.0), np.random.default_rng(9))
     reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist)
-    assert not reg.ok and "view changed" in reg.reason
+    assert not reg.ok and "view changed" in reg.reason and not reg.moved
 
 
 def test_a_displaced_camera_is_not_mistaken_for_a_rotation(
@@ -225,6 +229,81 @@ def test_blank_frames_are_refused_as_featureless(reference: tuple[Camera, Image]
     assert np.array_equal(reg.R_delta, np.eye(3)) and math.isnan(reg.angle_deg)
     reg = estimate_rotation(ref_img, blank, ref_cam.K)  # the current frame went blank
     assert not reg.ok and "tracked" in reg.reason
+
+
+def _night(image: Image, rng: np.random.Generator, light: float) -> Image:
+    out = light * image.astype(np.float64) + rng.normal(0.0, 2.0, image.shape)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize(
+    ("weather", "in_place"),
+    [
+        (lambda im, rng: rain(im, rng, 2500), True),  # heavy rain: 0.70 here
+        (lambda im, rng: rain(im, rng, 4000), True),
+        (lambda im, rng: fog(im, rng, 0.5), True),
+        (lambda im, rng: fog(im, rng, 0.9), True),
+        (lambda im, rng: _night(im, rng, 0.05), True),  # dusk: dim, still there
+        (lambda im, rng: _night(im, rng, 0.01), False),  # night: nothing left but noise
+        (lambda im, _rng: np.full_like(im, 90), False),  # a blank picture
+    ],
+    ids=["rain-2500", "rain-4000", "fog-0.5", "fog-0.9", "dusk", "night", "blank"],
+)
+def test_a_hidden_view_that_did_not_move_is_told_from_a_moved_camera(
+    renderer: Renderer,
+    spec: CameraSpec,
+    reference: tuple[Camera, Image],
+    weather: Callable[[Image, np.random.Generator], Image],
+    in_place: bool,
+) -> None:
+    """Weather that defeats the fine registration (it refuses every one of these) leaves
+    the coarse view where the reference has it, or shows nothing at all: hidden, not moved."""
+    ref_cam, ref_img = reference
+    rng = np.random.default_rng(30)
+    cur = weather(renderer.render(_offset(spec, 0.03, -0.02), rng), rng)
+    prepared = prepare_reference(ref_img)
+    reg = estimate_rotation(ref_img, cur, ref_cam.K, ref_cam.dist, prepared=prepared)
+    assert not reg.ok and not reg.moved, reg.reason
+    check = check_overview(prepared, cur, ref_cam.K)
+    assert check is not None and check.hidden, check
+    assert check.in_place is in_place and check.flat is not in_place, check
+    if in_place:  # the coarse shift is the drift, to the overview's 8 px
+        assert abs(check.shift_px[0] - ref_cam.K[0, 0] * math.radians(-0.03)) <= 12.0
+    assert ("in place" if in_place else "no structure") in check.describe()
+
+
+@pytest.mark.parametrize(
+    ("dpan_deg", "dtilt_deg", "drops"),
+    [(1.0, 0.0, 0), (1.0, 0.0, 2500), (0.6, 0.0, 2500), (3.0, 0.0, 2500), (0.0, -20.0, 0)],
+    ids=["1deg", "1deg-rain", "0.6deg-rain", "3deg-rain", "up-20deg"],
+)
+def test_a_moved_camera_is_not_hidden_by_weather(
+    renderer: Renderer,
+    spec: CameraSpec,
+    reference: tuple[Camera, Image],
+    dpan_deg: float,
+    dtilt_deg: float,
+    drops: int,
+) -> None:
+    """Beyond the 0.5 deg drift limit, in rain or not, and tilted up to show mostly sky,
+    the coarse view does not match in place and is not flat: the camera moved."""
+    ref_cam, ref_img = reference
+    rng = np.random.default_rng(31)
+    cur = renderer.render(_offset(spec, dpan_deg, dtilt_deg), rng)
+    cur = rain(cur, rng, drops) if drops else cur
+    check = check_overview(prepare_reference(ref_img), cur, ref_cam.K)
+    assert check is not None and not check.hidden, check
+    assert "does not match" in check.describe()
+
+
+def test_the_overview_check_needs_a_reference_with_structure(
+    reference: tuple[Camera, Image],
+) -> None:
+    ref_cam, ref_img = reference
+    blank = np.full_like(ref_img, 120)
+    assert check_overview(prepare_reference(blank), ref_img, ref_cam.K) is None
+    with pytest.raises(ValueError, match="differ in size"):
+        check_overview(prepare_reference(ref_img), ref_img[:540, :960], ref_cam.K)
 
 
 def test_sky_only_frame(renderer: Renderer, spec: CameraSpec) -> None:

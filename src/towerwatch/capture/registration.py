@@ -4,8 +4,11 @@ The calibration keeps one reference frame per camera, taken at the calibrated pr
 recalls a preset only to about 0.1 deg (some 9 px at f = 5200 px), so after each capture
 `corrected_camera` estimates the small rotation between the reference frame and the new one
 (`vision.registration`) and returns the calibrated camera turned by it. When the rotation
-cannot be trusted, or is larger than a preset recall may drift, it raises `CameraMoved`: the
-cycle must not measure with that camera.
+cannot be trusted, or is larger than a preset recall may drift, the cycle must not measure
+with that camera. Two refusals are told apart (`vision.registration.check_overview`):
+`CameraMoved` when the rotation was measured beyond the limit or the view no longer matches
+its reference (a device fault), and `ViewObscured` when the view is in place but hidden, or
+shows nothing at all (rain, fog, night: a frame that cannot be measured, not a fault).
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ from numpy.typing import NDArray
 from towerwatch.capture.errors import CaptureError
 from towerwatch.geometry.camera import Camera
 from towerwatch.vision.registration import (
+    OverviewCheck,
     ReferenceFeatures,
     Registration,
     RegistrationParams,
+    check_overview,
     correct_extrinsics,
     estimate_rotation,
     prepare_reference,
@@ -45,6 +50,17 @@ class CameraMoved(CaptureError):
             camera,
             f"camera moved or cannot be registered: {reason} "
             f"(rotation {angle}, residual {residual})",
+        )
+
+
+class ViewObscured(CaptureError):
+    """A camera's frame cannot be registered, but its view has not moved: it is hidden."""
+
+    def __init__(self, camera: str, reason: str, check: OverviewCheck) -> None:
+        self.reason = reason
+        self.check = check
+        super().__init__(
+            camera, f"view obscured, cannot be registered: {reason}; {check.describe()}"
         )
 
 
@@ -89,14 +105,19 @@ def reregister(
     current: NDArray[np.uint8],
     params: RegistrationParams | None = None,
 ) -> Reregistered:
-    """The reference camera turned by the drift seen in `current`; CameraMoved when refused."""
+    """The reference camera turned by the drift seen in `current`; CameraMoved or ViewObscured
+    when refused."""
     cam = reference.camera
     prepared = reference.features(params)
     reg = estimate_rotation(
         reference.image, current, cam.K, cam.dist, reference.mask, params, prepared=prepared
     )
     if not reg.ok:
-        raise CameraMoved(reference.name, reg.angle_deg, reg.residual_px, reg.reason)
+        check = None if reg.moved else check_overview(prepared, current, cam.K)
+        if check is not None and check.hidden:
+            raise ViewObscured(reference.name, reg.reason, check)
+        reason = reg.reason if check is None else f"{reg.reason}; {check.describe()}"
+        raise CameraMoved(reference.name, reg.angle_deg, reg.residual_px, reason)
     logger.info(
         "camera %s: drift %.4f deg corrected (residual %.2f px, %d of %d corners)",
         reference.name,
@@ -113,7 +134,8 @@ def corrected_camera(
     current: NDArray[np.uint8],
     params: RegistrationParams | None = None,
 ) -> Camera:
-    """The camera for measuring in `current` (GCS -> pixels); CameraMoved when refused."""
+    """The camera for measuring in `current` (GCS -> pixels); CameraMoved or ViewObscured
+    when refused."""
     return reregister(reference, current, params).camera
 
 
@@ -122,7 +144,7 @@ def corrected_pair(
     frames: tuple[NDArray[np.uint8], NDArray[np.uint8]],
     params: RegistrationParams | None = None,
 ) -> tuple[Camera, Camera]:
-    """(left, right) cameras for measuring in a captured pair; CameraMoved names the first."""
+    """(left, right) cameras for measuring in a captured pair; the refusal names the first."""
     left = corrected_camera(references[0], frames[0], params)
     right = corrected_camera(references[1], frames[1], params)
     return left, right

@@ -5,8 +5,8 @@ catenary, or fitted to staff marks (`vision.conductors.measure_conductors`).
 
 Nothing is changed: the answer shows the configured and the measured sag of each phase (or why
 it could not be measured), and staff update `sag_m` in the tower's config. A camera that moved
-off its calibrated pose is a CaptureFailed, like a cycle's camera_moved: no sag is measured
-against a calibration that no longer holds.
+off its calibrated pose, or whose view is hidden (rain, fog, night), is a CaptureFailed: no sag
+is measured against a calibration that no longer holds, or one the frame cannot confirm.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Any
 
-from towerwatch.capture.registration import CameraMoved, reregister
+from towerwatch.capture.registration import CameraMoved, ViewObscured, reregister
 from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.survey import SIDES
 from towerwatch.monitoring.cycle import ActiveCalibration
@@ -41,6 +41,11 @@ def measure_view_conductors(
             raise CaptureFailed(
                 f"view {view}: the {side} camera is off its calibrated pose ({exc}); "
                 "no sag is measured against that calibration"
+            ) from None
+        except ViewObscured as exc:
+            raise CaptureFailed(
+                f"view {view}: the {side} camera's frame cannot be registered ({exc}); "
+                "no sag is measured in it"
             ) from None
         cameras[side] = reg.camera
     cal = replace(active.calibration, left=cameras["left"], right=cameras["right"])

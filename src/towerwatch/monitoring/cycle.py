@@ -19,7 +19,11 @@ Fault mapping (`rules.DeviceFault`; the cycle then measures nothing, counts no c
   pre-processing burst -> "camera_offline" of that camera;
 - a burst none of whose frames but the first registers to it, one refused for moving (the
   picture moves while the PTZ reports still) -> "camera_moved";
-- registration refused (`CameraMoved`) -> "camera_moved".
+- registration refused (`CameraMoved`: the rotation measured beyond the drift limit, or the
+  view no longer matches its reference) -> "camera_moved".
+Not a fault: a frame that does not register but whose view is in place, or shows nothing
+(`ViewObscured`: rain, fog, night) is "not_measured" with the reason; no device alarm opens,
+camera_moved is not resolved by it, and every open clearance alarm is held.
 A detector raising an expected error is logged and recorded and the others still run; the
 cycle is then "not_measured" (unless it alarms) and counts as clear for no open alarm.
 
@@ -57,7 +61,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from towerwatch.capture.errors import CaptureError
 from towerwatch.capture.pair import FramePair, PairGrabber
-from towerwatch.capture.registration import CameraMoved, ReferenceFrame, reregister
+from towerwatch.capture.registration import CameraMoved, ReferenceFrame, ViewObscured, reregister
 from towerwatch.config.models import PreprocessConfig, ThresholdsConfig, ViewConfig
 from towerwatch.devices.base import PTZCamera, PTZPosition, PTZStatus
 from towerwatch.devices.errors import DeviceError
@@ -83,6 +87,7 @@ from towerwatch.monitoring.measure import (
 )
 from towerwatch.monitoring.orientation import ReferenceOrientationParams, orient_on_references
 from towerwatch.monitoring.rules import (
+    DEVICE_CODES,
     CycleResult,
     DeviceCode,
     DeviceFault,
@@ -411,6 +416,7 @@ class CycleOutcome:
     resolved_alarms: tuple[int, ...] = ()
     queued: bool = False  # the database was away: the results wait in the spool
     preprocessed: dict[str, Preprocessed] = field(default_factory=dict)  # per side, when on
+    obscured: dict[str, str] = field(default_factory=dict)  # per side: why it did not register
 
 
 class _Interrupted(Exception):
@@ -454,6 +460,7 @@ class _Run:
         self.preprocessed: dict[str, Preprocessed] = {}
         self.calibration: StereoCalibration | None = None  # drift-corrected
         self.residual_px: float | None = None
+        self.obscured: dict[str, str] = {}  # side -> why its frame, in place, did not register
         self.R_delta: dict[str, NDArray[np.float64]] = {}
         self.candidates: list[Candidate] = []
         self.detector_errors: dict[str, str] = {}
@@ -650,7 +657,8 @@ class _Run:
         )
 
     def register(self, active: ActiveCalibration, pair: FramePair) -> None:
-        """Drift-correct both cameras against the references; CameraMoved -> camera_moved."""
+        """Drift-correct both cameras against the references; CameraMoved -> camera_moved,
+        ViewObscured -> nothing measured, no fault."""
         fixed: dict[str, Camera] = {}
         R_delta: dict[str, NDArray[np.float64]] = {}
         residuals: list[float] = []
@@ -668,6 +676,10 @@ class _Run:
                 reg = fut.result()
             except CameraMoved as exc:
                 self.fault("camera_moved", str(exc), side)
+                continue
+            except ViewObscured as exc:
+                logger.warning("view %s: %s camera not measured: %s", self.name, side, exc)
+                self.obscured[side] = str(exc)
                 continue
             fixed[side], R_delta[side] = reg.camera, reg.registration.R_delta
             residuals.append(reg.registration.residual_px)
@@ -893,18 +905,22 @@ class _Run:
         """(outcome, fault text) of a completed cycle."""
         if self.faults:
             return "device_fault", "; ".join(d.message for d in result.device)
-        notes = unmeasured_notes(self.detector_errors, self.not_measured, result.refusals)
+        notes = "; ".join(
+            [f"{side} camera: {why}" for side, why in self.obscured.items()]
+            + [unmeasured_notes(self.detector_errors, self.not_measured, result.refusals)]
+        ).strip("; ")
         text = notes[:_MAX_FAULT_TEXT] or None
         if result.alarming:
             return "alarm", text
-        if self.not_measured or result.refusals or self.detector_errors:
+        if self.obscured or self.not_measured or result.refusals or self.detector_errors:
             return "not_measured", text
         return "clear", text
 
     def held(self) -> frozenset[str]:
-        """Open alarms this cycle cannot show are gone: all of them when a detector failed
-        (it did not look), else those an unmeasured candidate may be looking at."""
-        if self.detector_errors:
+        """Open alarms this cycle cannot show are gone: all of them when a frame was obscured
+        or a detector failed (nothing looked), else those an unmeasured candidate may be
+        looking at."""
+        if self.detector_errors or self.obscured:
             return frozenset(self.known)
         if self.calibration is None:
             return frozenset()
@@ -955,7 +971,16 @@ class _Run:
             device_alarms=tuple(
                 DeviceAlarmRecord(dd.code, dd.severity, dd.message) for dd in result.device
             ),
-            resolved_device_codes=tuple(sorted(resolved_device_codes(self.faults))),
+            resolved_device_codes=tuple(sorted(self.resolved_codes())),
+        )
+
+    def resolved_codes(self) -> frozenset[DeviceCode]:
+        """Device codes this cycle showed back to normal; an obscured frame does not show
+        that its camera is back on its pose."""
+        if not self.obscured:
+            return resolved_device_codes(self.faults)
+        return resolved_device_codes(
+            self.faults, checked=[c for c in DEVICE_CODES if c != "camera_moved"]
         )
 
     def persist(self, cycle_id: int | None, result: CycleResult) -> CycleOutcome:
@@ -1037,6 +1062,7 @@ class _Run:
             resolved_alarms=tuple(resolved),
             queued=queued,
             preprocessed=dict(self.preprocessed),
+            obscured=dict(self.obscured),
         )
 
     def finish_interrupted(self, cycle_id: int | None, why: str) -> CycleOutcome:

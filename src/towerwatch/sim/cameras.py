@@ -27,7 +27,7 @@ from towerwatch.sim.ptz_model import SimPreset, SimulatedPTZ
 from towerwatch.sim.render import Renderer, camera_key
 from towerwatch.sim.rtsp_server import RtspServer
 from towerwatch.sim.scene import CameraSpec, Obstacle, Scene
-from towerwatch.sim.weather import rain
+from towerwatch.sim.weather import fog, rain
 
 logger = logging.getLogger(__name__)
 
@@ -125,9 +125,11 @@ class SimulatedCamera:
         )
 
     def frame(self) -> NDArray[np.uint8]:
-        """The picture the dome sees now (BGR), in rain when the weather switch is on."""
+        """The picture the dome sees now (BGR), in fog and rain when their switches are on."""
         image = self._scene_frame()
-        drops = self.faults.rain_drops
+        density, drops = self.faults.fog_density, self.faults.rain_drops
+        if density > 0.0:
+            image = fog(image, self._rng, density)
         return rain(image, self._rng, drops) if drops > 0 else image
 
     def _scene_frame(self) -> NDArray[np.uint8]:

@@ -21,6 +21,7 @@ class Faults:
     clock_offset_s: float = 0.0  # the camera's clock runs this far from UTC
     stale_move_status: bool = True  # like Hikvision: MoveStatus stays IDLE during a goto
     rain_drops: int = 0  # weather: streaks of rain over every frame (400 light, 2500 heavy)
+    fog_density: float = 0.0  # weather: a fog veil over every frame (0 clear .. 1 opaque)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def update(self, changes: dict[str, Any]) -> None:
@@ -33,6 +34,8 @@ class Faults:
             for k, v in changes.items():
                 if k == "preset_drift_deg":
                     v = (float(v[0]), float(v[1]))
+                if k == "fog_density" and not 0.0 <= float(v) <= 1.0:
+                    raise ValueError(f"fog_density must be in [0, 1], got {v}")
                 setattr(self, k, v)
 
     def snapshot(self) -> dict[str, Any]:

@@ -1,6 +1,7 @@
-"""Weather painted over a rendered frame: what the simulated domes see in rain.
+"""Weather painted over a rendered frame: what the simulated domes see in rain and fog.
 
-Rain as a dome sees it: spray washes the scene out towards a grey, and drops near the lens
+Fog: a uniform veil of density d (0 clear, 1 nothing seen) in front of everything,
+out = (1 - d) scene + d grey, plus sensor noise. Rain as a dome sees it: spray washes the scene out towards a grey, and drops near the lens
 are blurred bright streaks, slanted by the wind, different in every frame and in each camera
 (nothing a stereo pair can match, and gone a frame later).
 """
@@ -15,6 +16,17 @@ RAIN_WASH_PER_DROP = 1.5e-4  # the share of the picture spray greys out, per str
 RAIN_WASH_MAX = 0.6
 RAIN_GREY = 170.0
 RAIN_SLANT = 0.25  # horizontal run of a streak per unit of its length
+FOG_GREY = 200.0
+SENSOR_NOISE = 3.0  # grey levels, added after the weather
+
+
+def fog(image: NDArray[np.uint8], rng: np.random.Generator, density: float) -> NDArray[np.uint8]:
+    """`image` (BGR or grey, uint8) seen through fog of `density` in [0, 1]."""
+    if not 0.0 <= density <= 1.0:
+        raise ValueError(f"fog density must be in [0, 1], got {density}")
+    out = (1.0 - density) * image.astype(np.float32) + density * FOG_GREY
+    out += rng.normal(0.0, SENSOR_NOISE, out.shape).astype(np.float32)
+    return np.asarray(np.clip(out, 0, 255), dtype=np.uint8)
 
 
 def rain(image: NDArray[np.uint8], rng: np.random.Generator, drops: int) -> NDArray[np.uint8]:
@@ -33,5 +45,5 @@ def rain(image: NDArray[np.uint8], rng: np.random.Generator, drops: int) -> NDAr
         cv2.line(streaks, (int(x), int(y)), end, float(b), 2)
     blurred = np.asarray(cv2.GaussianBlur(streaks, (0, 0), 1.5), dtype=np.float32)
     out += blurred[..., None] if image.ndim == 3 else blurred
-    out += rng.normal(0.0, 3.0, out.shape).astype(np.float32)
+    out += rng.normal(0.0, SENSOR_NOISE, out.shape).astype(np.float32)
     return np.asarray(np.clip(out, 0, 255), dtype=np.uint8)

@@ -11,13 +11,21 @@ x_cam_cur = R_delta @ x_cam_ref (camera frame: x right, y down, z forward; pixel
 check), undistorts them, finds the rotation most corners agree on by RANSAC over 2-point
 rotations (moving objects and swaying trees drop out), refines it by Gauss-Newton on the
 inliers' pixel residuals, and refuses, with a reason, when the answer cannot be trusted.
-`correct_extrinsics` applies R_delta to a calibrated camera. Images in, arrays out: no I/O.
+`correct_extrinsics` applies R_delta to a calibrated camera.
+
+A refusal is not yet a moved camera: rain, fog, night or a covered lens hide the corners a
+rotation needs while the dome still points where it did. `check_overview` tells the two
+apart on a coarse, high-passed copy of both frames (1/8 scale, so rain streaks and sensor
+noise average away while hills, roads and trees stay): the reference's structure is found
+again within the drift limit (in place), or the current frame has next to no structure left
+(flat: nothing says it moved), or neither (the view changed: moved). Images in, arrays out:
+no I/O.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -51,6 +59,12 @@ class RegistrationParams:
     pyramid_levels: int = 3
     ransac_hypotheses: int = 300
     seed: int = 0  # RANSAC sampling, so results are reproducible
+    # check_overview: ZNCC of the coarse views a hidden but unmoved frame keeps (heavy rain
+    # 0.5-0.7, fog 0.8-1.0; a 1 deg move drops it to 0.3, a changed view to < 0.1) ...
+    overview_min_zncc: float = 0.4
+    # ... and the share of the reference's coarse contrast below which a frame is flat
+    # (a dark night, dense fog, a blank picture: 0-0.04; a view of the sky keeps 0.2)
+    overview_flat_contrast: float = 0.1
 
     def __post_init__(self) -> None:
         if not 0.0 < self.scatter_quantile < 1.0:
@@ -75,6 +89,9 @@ class Registration:
     inliers: int
     tracked: int  # corners tracked both ways
     sigma_deg: float  # 1-sigma of the worst-determined rotation component
+    # refused because a soundly determined rotation exceeds max_angle_deg: a measured move,
+    # not a frame that could not be registered
+    moved: bool = False
 
 
 def rotation_homography(K: Array, R_delta: Array) -> Array:
@@ -155,6 +172,7 @@ class ReferenceFeatures:
     coarse: NDArray[np.float32]  # downscaled gray for the phase-correlation seed
     window: NDArray[np.float32]
     params: RegistrationParams
+    overview: NDArray[np.float32]  # 1/8 scale, high-passed (`check_overview`)
 
 
 def _coarse(gray: Image) -> NDArray[np.float32]:
@@ -197,7 +215,7 @@ def prepare_reference(
     window = np.asarray(
         cv2.createHanningWindow((coarse.shape[1], coarse.shape[0]), cv2.CV_32F), dtype=np.float32
     )
-    return ReferenceFeatures(ref, corners, coarse, window, p)
+    return ReferenceFeatures(ref, corners, coarse, window, p, _overview(ref))
 
 
 def _coarse_shift(ref: ReferenceFeatures, cur: Image) -> tuple[float, float]:
@@ -422,9 +440,94 @@ def estimate_rotation(
             **partial,
         )
     if angle > p.max_angle_deg:
-        return _refusal(
-            f"camera moved: rotation {angle:.3f} deg exceeds the "
-            f"{p.max_angle_deg} deg a preset recall may drift",
-            **partial,
+        return replace(
+            _refusal(
+                f"camera moved: rotation {angle:.3f} deg exceeds the "
+                f"{p.max_angle_deg} deg a preset recall may drift",
+                **partial,
+            ),
+            moved=True,
         )
     return Registration(True, "ok", R, angle, residual, n_in, n, sigma_deg)
+
+
+_OVERVIEW_SCALE = 8
+_OVERVIEW_HIGHPASS_SIGMA = 3.0  # overview pixels: removes a fog veil and slow shading
+
+
+def _overview(gray: Image) -> NDArray[np.float32]:
+    small = cv2.resize(
+        gray, None, fx=1 / _OVERVIEW_SCALE, fy=1 / _OVERVIEW_SCALE, interpolation=cv2.INTER_AREA
+    ).astype(np.float32)
+    out: NDArray[np.float32] = small - cv2.GaussianBlur(small, (0, 0), _OVERVIEW_HIGHPASS_SIGMA)
+    return out
+
+
+@dataclass(frozen=True)
+class OverviewCheck:
+    """Whether a frame that did not register still shows the reference's view in place.
+
+    `zncc` is the best normalized correlation of the coarse views over shifts up to the
+    drift limit, found at `shift_px` (full-resolution pixels); `contrast` is the current
+    frame's coarse contrast over the reference's.
+    """
+
+    zncc: float
+    shift_px: tuple[float, float]
+    contrast: float
+    in_place: bool  # the reference's structure is there, within the drift limit
+    flat: bool  # the frame shows next to no structure (nothing says it moved)
+
+    @property
+    def hidden(self) -> bool:
+        """The view is hidden, not moved: a frame to report as unmeasurable, not a fault."""
+        return self.in_place or self.flat
+
+    def describe(self) -> str:
+        """One line for logs and cycle notes."""
+        if self.in_place:
+            what = "the view is in place but hidden (rain, fog, night or a dirty lens?)"
+        elif self.flat:
+            what = "the frame shows next to no structure (night, dense fog, a covered lens?)"
+        else:
+            what = "the view does not match its reference within the drift limit"
+        return (
+            f"{what}: coarse correlation {self.zncc:.2f} at "
+            f"({self.shift_px[0]:.0f}, {self.shift_px[1]:.0f}) px, "
+            f"contrast {100 * self.contrast:.0f} % of the reference's"
+        )
+
+
+def check_overview(
+    reference: ReferenceFeatures, current: NDArray[np.generic], K: Array
+) -> OverviewCheck | None:
+    """The coarse view of `current` against the reference's (see the module docstring);
+    None when the reference itself has no coarse structure to compare."""
+    p = reference.params
+    ref = reference.overview
+    cur = _overview(_gray(current, "current"))
+    if cur.shape != ref.shape:
+        raise ValueError(f"frames differ in size: {ref.shape} and {cur.shape} (overview)")
+    ref_std = float(ref.std())
+    if not ref_std > 1e-3:
+        return None
+    contrast = float(cur.std()) / ref_std
+    limit = float(K[0, 0]) * math.tan(math.radians(p.max_angle_deg)) / _OVERVIEW_SCALE
+    m = int(math.ceil(limit)) + 1  # one more, so a peak at the limit is seen as beyond it
+    h, w = ref.shape
+    if h <= 2 * m + 8 or w <= 2 * m + 8:
+        return None
+    if not float(cur.std()) > 1e-6:
+        zncc, dx, dy = 0.0, 0.0, 0.0
+    else:
+        scores = cv2.matchTemplate(cur, ref[m : h - m, m : w - m], cv2.TM_CCOEFF_NORMED)
+        _, best, _, (bx, by) = cv2.minMaxLoc(scores)
+        zncc, dx, dy = float(best), float(bx - m), float(by - m)
+    in_place = zncc >= p.overview_min_zncc and math.hypot(dx, dy) <= limit
+    return OverviewCheck(
+        zncc,
+        (dx * _OVERVIEW_SCALE, dy * _OVERVIEW_SCALE),
+        contrast,
+        in_place,
+        not in_place and contrast < p.overview_flat_contrast,
+    )
