@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from net_support import free_base_port
-from towerwatch.capture.pair import PairGrabber
+from towerwatch.capture.pair import FramePair, PairGrabber
 from towerwatch.capture.rtsp_reader import RtspReader, StreamState
 from towerwatch.config.models import ThresholdsConfig, ViewConfig, default_threshold_tree
 from towerwatch.devices.base import PTZCamera, PTZPosition
@@ -31,6 +31,7 @@ from towerwatch.devices.verify import wait_for_preset
 from towerwatch.fileio import write_atomic
 from towerwatch.formats.calibration_file import calibration_to_dict
 from towerwatch.geometry.calibrate import calibrate_survey
+from towerwatch.geometry.calibration import StereoCalibration
 from towerwatch.geometry.camera import Camera, depth_m, project, rays_gcs
 from towerwatch.geometry.conductor import Catenary
 from towerwatch.geometry.survey import Survey, SurveyPoint
@@ -161,6 +162,22 @@ def ray_hit(
     return C + t * d, miss
 
 
+def stands_in_scene(
+    scene: Scene, X: np.ndarray, sigma_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> bool:
+    """X (GCS) is on something standing in the scene, an obstacle or a calibration pole,
+    within 2.5 m plus 3 sigma (a far point's range sigma runs to metres)."""
+    margin_m = 2.5 + 3.0 * max(sigma_m)
+    for o in scene.obstacles:
+        if np.hypot(*(X[:2] - o.foot_gcs[:2])) <= o.width_m / 2 + margin_m:
+            if X[2] <= o.foot_gcs[2] + o.height_m + margin_m:
+                return True
+    poles = [(x, y) for x in scene.poles.x_m for y in scene.poles.y_m]
+    poles += [(c.foot_gcs[0], c.foot_gcs[1]) for c in scene.check_poles]
+    top = max(scene.poles.marker_heights_m, default=0.0) + margin_m
+    return any(np.hypot(X[0] - x, X[1] - y) <= margin_m and X[2] <= top for x, y in poles)
+
+
 @dataclass
 class Calibrated:
     """An activated calibration and the true cameras at the pose it was made at."""
@@ -276,11 +293,18 @@ class Rig:
         """Calibrate the view where the domes land now, grab references, store and activate."""
         self.wait_streaming()
         settled = self.goto_and_settle()
-        reported = {side: cam.status().position for side, cam in self.cameras.items()}
         true_pose = {side: self.true_pose(side) for side in SIDES}
         cams = {side: camera_at(self.spec(side), true_pose[side]) for side in SIDES}
         cal = calibrate_survey(survey_from(self.scene, cams, np.random.default_rng(seed)))
-        frames = self.grabber.grab_pair(settled)
+        return self.activate(cal, self.grabber.grab_pair(settled), cams)
+
+    def activate(
+        self, cal: StereoCalibration, frames: FramePair, true_cameras: dict[str, Camera]
+    ) -> Calibrated:
+        """Store `cal` with `frames` as its references, at the poses the domes report now,
+        and activate it."""
+        reported = {side: cam.status().position for side, cam in self.cameras.items()}
+        true_pose = {side: self.true_pose(side) for side in SIDES}
         now = datetime.now(UTC)
         rms = [v for v in cal.rms_px().values() if v is not None]
         with self.session_factory() as session:
@@ -307,7 +331,7 @@ class Rig:
                 at=now,
             )
             session.commit()
-            return Calibrated(row.id, cams, true_pose)
+            return Calibrated(row.id, true_cameras, true_pose)
 
     def stop(self) -> None:
         """Stop readers, adapters and the simulated pair."""
@@ -373,11 +397,15 @@ def build_rig(
 
 
 def start_rig(
-    data_dir: Path, scene: Scene | None = None, fps: float = 10.0, database_url: str | None = None
+    data_dir: Path,
+    scene: Scene | None = None,
+    fps: float = 10.0,
+    database_url: str | None = None,
+    jpeg_quality: int = 85,
 ) -> Rig:
     """Start the simulated pair in this process, and a rig on it under data_dir."""
     scene = scene or load_scene("demo")
-    pair = SimulatedPair(scene, base_port=free_base_port(), fps=fps)
+    pair = SimulatedPair(scene, base_port=free_base_port(), fps=fps, jpeg_quality=jpeg_quality)
     pair.start()
     try:
         return build_rig(pair.ready_line()["cameras"], data_dir, scene, pair, database_url)

@@ -26,6 +26,7 @@ from cycle_fixtures import (
     Rig,
     crane_geometry,
     ray_hit,
+    stands_in_scene,
     start_rig,
 )
 from sqlalchemy import func, select
@@ -47,7 +48,7 @@ from towerwatch.monitoring.detector import Candidate, DetectionInput
 from towerwatch.monitoring.stereo_detector import StereoDetector
 from towerwatch.sim.optics import camera_at
 from towerwatch.sim.render import Renderer
-from towerwatch.sim.scene import Obstacle, Scene
+from towerwatch.sim.scene import Obstacle
 from towerwatch.storage import calibrations as calibration_store
 from towerwatch.storage.engine import make_engine, make_session_factory
 from towerwatch.storage.forward import StoreAndForward
@@ -611,7 +612,7 @@ def test_rain_raises_no_clearance_alarm(rig: Rig, active: ActiveCalibration, dro
     for out in outs:
         for m in out.measured:  # what rain lets through stands in the scene
             X, sigma = np.array(m.obj.X_gcs), m.sigma_gcs_m
-            assert _stands_at(rig.scene, X, sigma), (m.uv_left, m.obj.X_gcs, sigma)
+            assert stands_in_scene(rig.scene, X, sigma), (m.uv_left, m.obj.X_gcs, sigma)
     # The confirmation dropped what rain made (without it, light rain raised critical
     # alarms near the conductors), or the stereo detector refused the frames.
     # Heavy rain can also leave too few corners to register a frame: the view is in place
@@ -629,22 +630,6 @@ def test_rain_raises_no_clearance_alarm(rig: Rig, active: ActiveCalibration, dro
     for _ in range(FAST.resolve_after_n):
         assert run_cycle(clean, active).outcome == "clear"
     assert not _alarms(rig, kind="clearance", active=True)
-
-
-def _stands_at(
-    scene: Scene, X: np.ndarray, sigma_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-) -> bool:
-    """X (GCS) is on something standing in the scene, an obstacle or a calibration pole,
-    within 2.5 m plus 3 sigma (a far point's range sigma runs to metres)."""
-    margin_m = 2.5 + 3.0 * max(sigma_m)
-    for o in scene.obstacles:
-        if np.hypot(*(X[:2] - o.foot_gcs[:2])) <= o.width_m / 2 + margin_m:
-            if X[2] <= o.foot_gcs[2] + o.height_m + margin_m:
-                return True
-    poles = [(x, y) for x in scene.poles.x_m for y in scene.poles.y_m]
-    poles += [(c.foot_gcs[0], c.foot_gcs[1]) for c in scene.check_poles]
-    top = max(scene.poles.marker_heights_m, default=0.0) + margin_m
-    return any(np.hypot(X[0] - x, X[1] - y) <= margin_m and X[2] <= top for x, y in poles)
 
 
 def _clearance_ids(rig: Rig) -> set[int]:

@@ -67,6 +67,7 @@ class SimulatedCamera:
         password: str,
         seed: int,
         fps: float,
+        jpeg_quality: int = 85,
     ) -> None:
         self.side = side
         self.spec = spec
@@ -89,6 +90,7 @@ class SimulatedCamera:
             self.frame,
             self.faults,
             fps=fps,
+            jpeg_quality=jpeg_quality,
             credentials=(username, password),
             path=STREAM_PATH,
             name=f"sim-{side}",
@@ -215,6 +217,7 @@ class SimulatedPair:
         password: str = "sim-Passw0rd",
         seed: int = 0,
         fps: float = 10.0,
+        jpeg_quality: int = 85,  # the RTSP stream's (a camera's main stream: 85-95)
     ) -> None:
         self._box = _SceneBox(scene, Renderer(scene))
         self.cameras = {
@@ -228,6 +231,7 @@ class SimulatedPair:
                 password,
                 seed,
                 fps,
+                jpeg_quality,
             )
             for k, (side, spec) in enumerate((("left", scene.left), ("right", scene.right)))
         }
@@ -237,6 +241,12 @@ class SimulatedPair:
     def scene(self) -> Scene:
         """The scene as it is now."""
         return self._box.scene
+
+    def set_scene(self, scene: Scene) -> None:
+        """Replace the whole scene (same cameras): poles taken away after a calibration."""
+        if (scene.left, scene.right) != (self.scene.left, self.scene.right):
+            raise ValueError("set_scene keeps the cameras: the new scene has other ones")
+        self._box.set_scene(scene)
 
     def put_obstacle(self, obstacle: Obstacle) -> None:
         """Add an obstacle, or replace the one with its name."""

@@ -38,6 +38,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
@@ -359,8 +360,15 @@ def silhouette_top(
         raise SilhouetteRefused("no contrast at the region's top")
     r0 = iv - 6 + int(above[0])
 
+    # the object's pixels, a codec's speckle opened away: through the stream (JPEG 4:2:0)
+    # single differing pixels a few px off the object widened a row's extent, and the side
+    # fits then got 1-2 rows
+    on_mask = cv2.morphologyEx(
+        (D > threshold).astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)
+    )
+
     def extent(v: int) -> tuple[int, int] | None:
-        on = np.flatnonzero(D[v, iu - reach : iu + reach + 1] > threshold)
+        on = np.flatnonzero(on_mask[v, iu - reach : iu + reach + 1])
         if on.size == 0 or on[0] == 0 or on[-1] == 2 * reach:
             return None
         return iu - reach + int(on[0]), iu - reach + int(on[-1])
