@@ -40,6 +40,7 @@ from machine import machine  # noqa: E402
 from test_soak import (  # noqa: E402
     CAMERA_FAULTS,
     FD_GROWTH_MAX,
+    GAP_CYCLES,
     GRAB_TIMEOUT_S,
     HEAP_CURVE_EVERY,
     KINDS,
@@ -192,7 +193,8 @@ def markdown(result: SoakResult, args: argparse.Namespace, loads: tuple[float, f
         f"Machine: {machine()}; 1-minute load average {loads[0]:.1f} before the run and "
         f"{loads[1]:.1f} after (other jobs shared the cores). `benchmarks/run_soak.py --cycles "
         f"{args.cycles} --seed {args.seed} --settle-s {args.settle_s:g} --poll-s {args.poll_s:g} "
-        f"--p-fault {args.p_fault:g}`, MALLOC_ARENA_MAX "
+        f"--p-fault {args.p_fault:g} --gap-cycles {args.gap_cycles[0]},{args.gap_cycles[1]}`, "
+        "MALLOC_ARENA_MAX "
         f"{os.environ.get('MALLOC_ARENA_MAX', 'unset')}, MALLOC_MMAP_THRESHOLD_ "
         f"{os.environ.get('MALLOC_MMAP_THRESHOLD_', 'unset')}: {f['cycles']} cycles in "
         f"{f['runtime_s'] / 60:.1f} min. The daemon's `Monitor` (baseline detector, camera health check after every",
@@ -329,6 +331,14 @@ class HeapDiff:
         return out
 
 
+def _pair(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX (two integers), got {text!r}") from None
+    return a, b
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=1000)
@@ -344,6 +354,14 @@ def main() -> int:
         help="print what the heap grew by between cycles K1 and K2, by site",
     )
     ap.add_argument("--heap-frames", type=int, default=1)
+    ap.add_argument(
+        "--gap-cycles",
+        type=_pair,
+        default=GAP_CYCLES,
+        metavar="MIN,MAX",
+        help=f"clear cycles between intrusions (default {GAP_CYCLES[0]},{GAP_CYCLES[1]}: "
+        "about 42 %% of cycles under an intrusion, which take 2.5x a quiet cycle)",
+    )
     args = ap.parse_args()
     heap = None
     if args.heap_diff is not None:
@@ -366,6 +384,7 @@ def main() -> int:
             params=params,
             p_fault=args.p_fault,
             after_cycle=heap,
+            gap_cycles=args.gap_cycles,
         )
     load_after = os.getloadavg()[0]
     if args.log is not None:

@@ -306,9 +306,17 @@ def _switches(kind: str, rng: np.random.Generator) -> tuple[dict[str, Any], dict
     return {}, {}
 
 
-def make_plan(cycles: int, seed: int, p_fault: float = P_FAULT_START) -> Plan:
+def make_plan(
+    cycles: int,
+    seed: int,
+    p_fault: float = P_FAULT_START,
+    gap_cycles: tuple[int, int] = GAP_CYCLES,
+) -> Plan:
     """A seeded plan of fault windows and intrusions over `cycles` cycles; `p_fault`: the
-    chance a window starts at an eligible cycle."""
+    chance a window starts at an eligible cycle; `gap_cycles`: the clear cycles between
+    intrusions (min, max; the defaults put about 42 % of cycles under an intrusion)."""
+    if not GAP_CYCLES[0] <= gap_cycles[0] <= gap_cycles[1]:
+        raise ValueError(f"gap_cycles must be ({GAP_CYCLES[0]} or more, >= min), got {gap_cycles}")
     if cycles < WARMUP_CYCLES + TAIL_CYCLES + 10:
         raise ValueError(f"a soak needs at least {WARMUP_CYCLES + TAIL_CYCLES + 10} cycles")
     rng = np.random.default_rng(seed)
@@ -316,7 +324,7 @@ def make_plan(cycles: int, seed: int, p_fault: float = P_FAULT_START) -> Plan:
     intrusions: list[Intrusion] = []
     k = WARMUP_CYCLES
     while True:
-        start = k + int(rng.integers(GAP_CYCLES[0], GAP_CYCLES[1] + 1))
+        start = k + int(rng.integers(gap_cycles[0], gap_cycles[1] + 1))
         end = start + int(rng.integers(INTRUSION_CYCLES[0], INTRUSION_CYCLES[1] + 1)) - 1
         if end > last:
             break
@@ -608,14 +616,15 @@ def run_soak(
     params: CycleParams = PARAMS,
     p_fault: float = P_FAULT_START,
     after_cycle: Callable[[int], None] | None = None,
+    gap_cycles: tuple[int, int] = GAP_CYCLES,
 ) -> SoakResult:
     """Run the plan of `cycles` cycles; the log and the store's facts afterwards.
 
     `trace_memory`: run tracemalloc for the Python-heap figure (it slows cycles down).
     `params`: the cycle's PTZ timing (the long form may settle faster than the CI soak).
-    `p_fault`: as make_plan's. `after_cycle(k)`: called once cycle k is logged (the long
-    form's heap snapshots)."""
-    plan = make_plan(cycles, seed, p_fault)
+    `p_fault`, `gap_cycles`: as make_plan's. `after_cycle(k)`: called once cycle k is logged
+    (the long form's heap snapshots)."""
+    plan = make_plan(cycles, seed, p_fault, gap_cycles)
     say = progress or (lambda _msg: None)
     tally = LogTally()
     ours = logging.getLogger("towerwatch")
