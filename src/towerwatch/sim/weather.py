@@ -1,9 +1,10 @@
 """Weather painted over a rendered frame: what the simulated domes see in rain and fog.
 
 Fog: a uniform veil of density d (0 clear, 1 nothing seen) in front of everything,
-out = (1 - d) scene + d grey, plus sensor noise. Rain as a dome sees it: spray washes the scene out towards a grey, and drops near the lens
-are blurred bright streaks, slanted by the wind, different in every frame and in each camera
-(nothing a stereo pair can match, and gone a frame later).
+out = (1 - d) scene + d grey, plus sensor noise. Rain as a dome sees it: spray washes the
+scene out towards a grey, and drops near the lens are blurred bright streaks, slanted by the
+wind, different in every frame and in each camera (nothing a stereo pair can match, and gone
+a frame later).
 """
 
 from __future__ import annotations
