@@ -804,9 +804,11 @@ class _Run:
         dt = max(second.left.t_mono, second.right.t_mono) - first_mono
         gone = [m for m in mine if not any(_same_point(m, n, c) for n in seen)]
         stood = [m for m in alarming if not any(m is g for g in gone)]
-        self.ctx.confirmed = (
-            self.ctx.confirmed + [Vouched(m, self.ctx.cycles_run) for m in stood]
-        )[-c.remember_points :]
+        known = self.ctx.confirmed
+        fresh = [m for m in stood if not any(_same_point(v.point, m, c) for v in known)]
+        self.ctx.confirmed = (known + [Vouched(m, self.ctx.cycles_run) for m in fresh])[
+            -c.remember_points :
+        ]
         self._unconfirmed(
             gone,
             f"transient: not found again in a pair {dt:.2f} s later (rain, snow, a bird?)",
@@ -948,10 +950,9 @@ class _Run:
         """(outcome, fault text) of a completed cycle."""
         if self.faults:
             return "device_fault", "; ".join(d.message for d in result.device)
-        notes = "; ".join(
-            [f"{side} camera: {why}" for side, why in self.obscured.items()]
-            + [unmeasured_notes(self.detector_errors, self.not_measured, result.refusals)]
-        ).strip("; ")
+        parts = [f"{side} camera: {why}" for side, why in self.obscured.items()]
+        parts.append(unmeasured_notes(self.detector_errors, self.not_measured, result.refusals))
+        notes = "; ".join(p for p in parts if p)
         text = notes[:_MAX_FAULT_TEXT] or None
         if result.alarming:
             return "alarm", text
