@@ -40,7 +40,6 @@ from towerwatch.monitoring.baseline import BaselineDetector
 from towerwatch.monitoring.cycle import (
     ActiveCalibration,
     CalibrationUnusable,
-    ConfirmParams,
     CycleOutcome,
     load_active_calibration,
     run_cycle,
@@ -631,53 +630,6 @@ def test_rain_raises_no_clearance_alarm(rig: Rig, active: ActiveCalibration, dro
     for _ in range(FAST.resolve_after_n):
         assert run_cycle(clean, active).outcome == "clear"
     assert not _alarms(rig, kind="clearance", active=True)
-
-
-class _Flicker(_Projecting):
-    """A stand-in for an automatic detector (named as one the confirmation re-runs): it sees
-    `points` in every pair, and `phantoms` only in the next pair it is given (a rain streak
-    pair, gone from the confirmation's pair)."""
-
-    name = "flicker"
-
-    def __init__(self, points: list[np.ndarray]) -> None:
-        super().__init__(points)
-        self.phantoms: list[np.ndarray] = []
-
-    def detect(self, inp: DetectionInput) -> list[Candidate]:
-        shown, self.phantoms = self.points + self.phantoms, []
-        out = _Projecting(shown).detect(inp)
-        return [replace(c, source=self.name) for c in out]
-
-
-def test_every_alarming_point_is_confirmed_unless_a_recent_confirmation_vouches_for_it(
-    rig: Rig, active: ActiveCalibration
-) -> None:
-    """Rain refreshed open alarms with streak points while only new alarms were confirmed
-    (benchmarks/run_rain.py). Now a phantom that falls inside an open alarm, closer to the
-    conductor than its object, is confirmed and dropped; the standing object is confirmed
-    once, and the cycles after rely on that (no second pair) while it stays where it was."""
-    flicker = _Flicker([T3_UPPER])
-    params = replace(FAST, confirm=ConfirmParams(detectors=("flicker",)))
-    ctx = rig.context(detectors=[flicker], params=params)
-    first = run_cycle(ctx, active)
-    assert "confirmation" in first.stage_timings_s  # a new alarm: T3 confirmed
-    (alarm,) = _alarms(rig, kind="clearance", active=True)
-    again = run_cycle(ctx, active)
-    assert "confirmation" not in again.stage_timings_s  # vouched for by the first
-    phantom = T3_UPPER + np.array([0.0, 0.0, 4.0])  # above the crown, nearer phase C
-    flicker.phantoms = [phantom]
-    out = run_cycle(ctx, active)
-    assert "confirmation" in out.stage_timings_s, out.stage_timings_s
-    (gone,) = [nm for nm in out.not_measured if nm.stage == "confirmation"]
-    assert "transient" in gone.reason
-    (m,) = out.measured
-    assert np.allclose(m.obj.X_gcs, T3_UPPER, atol=0.5)  # the alarm keeps the crown's point
-    (row,) = _alarms(rig, kind="clearance", active=True)
-    assert row.id == alarm.id and row.count == 3
-    linked = [r for r in _measurements(rig, out.cycle_id) if r.alarm_id == alarm.id]
-    assert linked and all(abs(r.z_gcs - T3_UPPER[2]) < 0.5 for r in linked)
-    _clear_all(rig, active)
 
 
 def _clearance_ids(rig: Rig) -> set[int]:

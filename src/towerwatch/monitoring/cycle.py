@@ -191,18 +191,15 @@ class Preprocessed:
 
 @dataclass(frozen=True)
 class ConfirmParams:
-    """An alarming point of an automatic detector is confirmed on a second pair.
+    """A new clearance alarm from an automatic detector is confirmed on a second pair.
 
     Rain, snow, insects and birds are in one pair and gone from the next: drops near the
     lens are bright streaks that differ between the cameras, and dense stereo pairs some of
     them into "objects" near the conductors (critical alarms from light rain, without this).
     An object that stands is found again where it was: a measured point of the second pair
     within `max_gcs_m` (or `sigma_k` combined sigmas) in GCS and `max_left_px` in the left
-    image. Every alarming point of the detectors re-run is confirmed (operator and ML flags
-    are not), unless a point confirmed within the last `remember_cycles` cycles vouches for
-    it (the same tolerance): a standing crane is confirmed once, not every cycle. An open
-    alarm vouches for nothing: in light rain, while only new alarms were confirmed, streak
-    points refreshed open alarms in 6 of 75 cycles (benchmarks/run_rain.py).
+    image. Only new alarms are confirmed (an open alarm's object was, when it opened), and
+    only candidates of the detectors re-run (operator and ML flags are not).
     """
 
     delay_s: float = 0.15  # the second pair is grabbed at least this long after the first
@@ -210,16 +207,6 @@ class ConfirmParams:
     sigma_k: float = 3.0
     max_left_px: float = 12.0
     detectors: tuple[str, ...] = ("stereo", "baseline")
-    remember_cycles: int = 3
-    remember_points: int = 64  # the most confirmed points a view keeps
-
-
-@dataclass
-class Vouched:
-    """A point confirmed on a second pair, and the view's cycle that last relied on it."""
-
-    point: Measured
-    cycle: int
 
 
 @dataclass(frozen=True)
@@ -395,9 +382,6 @@ class ViewContext:
     alarm_footprints: dict[str, Footprint] = field(default_factory=dict)
     # Alarms raised by reports still queued on disk (the database does not have them yet).
     queued_alarms: dict[str, tuple[float, float]] = field(default_factory=dict)
-    # Cycles run, and the points recent confirmations found standing (`ConfirmParams`).
-    cycles_run: int = 0
-    confirmed: list[Vouched] = field(default_factory=list)
 
     @property
     def writer(self) -> StoreAndForward:
@@ -466,7 +450,6 @@ class _Run:
         shutdown: threading.Event | None,
     ) -> None:
         self.ctx, self.active, self.params = ctx, active, ctx.params
-        ctx.cycles_run += 1
         self.name = ctx.view.name
         self.shutdown = shutdown or threading.Event()
         self.timings: dict[str, float] = {}
@@ -744,34 +727,13 @@ class _Run:
         )
 
     def needs_confirmation(self) -> bool:
-        """An alarming point of a detector the confirmation re-runs that no recent
-        confirmation vouches for."""
+        """A new clearance alarm stands on candidates of a detector the confirmation re-runs."""
         c = self.params.confirm
         if c is None or self.result is None or self.pair is None or self.calibration is None:
             return False
-        now = self.ctx.cycles_run
-        self.ctx.confirmed = [v for v in self.ctx.confirmed if now - v.cycle <= c.remember_cycles]
-        return bool(self._unvouched(c))
-
-    def _alarming(self, c: ConfirmParams) -> list[Measured]:
-        """The measured points of the re-run detectors that alarm (each alarm's worst)."""
-        assert self.result is not None
-        worst = {d.position_gcs for d in self.result.alarming}
-        return [
-            m for m in self.measured if m.candidate.source in c.detectors and m.obj.X_gcs in worst
-        ]
-
-    def _unvouched(self, c: ConfirmParams) -> list[Measured]:
-        """Alarming points no remembered confirmation vouches for; those that are vouched for
-        renew their voucher."""
-        out = []
-        for m in self._alarming(c):
-            voucher = next((v for v in self.ctx.confirmed if _same_point(v.point, m, c)), None)
-            if voucher is None:
-                out.append(m)
-            else:
-                voucher.cycle = self.ctx.cycles_run
-        return out
+        return any(d.fingerprint not in self.known for d in self.result.alarming) and any(
+            m.candidate.source in c.detectors for m in self.measured
+        )
 
     def confirm(self, active: ActiveCalibration) -> None:
         """Grab a second pair, detect and measure again with the re-run detectors; the
@@ -781,7 +743,6 @@ class _Run:
         assert c is not None and self.pair is not None and self.calibration is not None
         first_mono = max(self.pair.left.t_mono, self.pair.right.t_mono)
         mine = [m for m in self.measured if m.candidate.source in c.detectors]
-        alarming = self._alarming(c)
         try:
             second = self.ctx.grabber.grab_pair(
                 first_mono + c.delay_s, max_skew_s=p.max_skew_s, timeout_s=p.grab_timeout_s
@@ -803,12 +764,6 @@ class _Run:
         self.candidates, self.measured, self.not_measured = saved
         dt = max(second.left.t_mono, second.right.t_mono) - first_mono
         gone = [m for m in mine if not any(_same_point(m, n, c) for n in seen)]
-        stood = [m for m in alarming if not any(m is g for g in gone)]
-        known = self.ctx.confirmed
-        fresh = [m for m in stood if not any(_same_point(v.point, m, c) for v in known)]
-        self.ctx.confirmed = (known + [Vouched(m, self.ctx.cycles_run) for m in fresh])[
-            -c.remember_points :
-        ]
         self._unconfirmed(
             gone,
             f"transient: not found again in a pair {dt:.2f} s later (rain, snow, a bird?)",
@@ -950,9 +905,10 @@ class _Run:
         """(outcome, fault text) of a completed cycle."""
         if self.faults:
             return "device_fault", "; ".join(d.message for d in result.device)
-        parts = [f"{side} camera: {why}" for side, why in self.obscured.items()]
-        parts.append(unmeasured_notes(self.detector_errors, self.not_measured, result.refusals))
-        notes = "; ".join(p for p in parts if p)
+        notes = "; ".join(
+            [f"{side} camera: {why}" for side, why in self.obscured.items()]
+            + [unmeasured_notes(self.detector_errors, self.not_measured, result.refusals)]
+        ).strip("; ")
         text = notes[:_MAX_FAULT_TEXT] or None
         if result.alarming:
             return "alarm", text
