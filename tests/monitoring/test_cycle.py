@@ -40,7 +40,9 @@ from towerwatch.monitoring.baseline import BaselineDetector
 from towerwatch.monitoring.cycle import (
     ActiveCalibration,
     CalibrationUnusable,
+    ConfirmParams,
     CycleOutcome,
+    ViewContext,
     load_active_calibration,
     run_cycle,
 )
@@ -630,6 +632,88 @@ def test_rain_raises_no_clearance_alarm(rig: Rig, active: ActiveCalibration, dro
     for _ in range(FAST.resolve_after_n):
         assert run_cycle(clean, active).outcome == "clear"
     assert not _alarms(rig, kind="clearance", active=True)
+
+
+class _Flicker(_Projecting):
+    """A stand-in for an automatic detector (named as one the confirmation re-runs): it sees
+    `points` in every pair, and `phantoms` only in the next pair it is given (a rain streak
+    pair, gone from the confirmation's pair)."""
+
+    name = "flicker"
+
+    def __init__(self, points: list[np.ndarray]) -> None:
+        super().__init__(points)
+        self.phantoms: list[np.ndarray] = []
+
+    def detect(self, inp: DetectionInput) -> list[Candidate]:
+        shown, self.phantoms = self.points + self.phantoms, []
+        return [replace(c, source=self.name) for c in _Projecting(shown).detect(inp)]
+
+
+def _flicker_context(rig: Rig, flicker: _Flicker) -> ViewContext:
+    params = replace(FAST, confirm=ConfirmParams(detectors=(flicker.name,)))
+    return rig.context(detectors=[flicker], params=params)
+
+
+def test_a_point_off_an_open_alarms_footprint_is_confirmed_one_on_it_is_not(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    """Rain refreshed open alarms with streak points while only new alarms were confirmed
+    (benchmarks/run_rain.py). A point that falls inside an open alarm but away from where
+    its object was measured (here above the crown, nearer phase C) is confirmed on a second
+    pair and dropped; the crown, on the alarm's footprint, needs no second pair."""
+    flicker = _Flicker([T3_UPPER])
+    ctx = _flicker_context(rig, flicker)
+    first = run_cycle(ctx, active)
+    assert "confirmation" in first.stage_timings_s  # a new alarm
+    (alarm,) = _alarms(rig, kind="clearance", active=True)
+    again = run_cycle(ctx, active)
+    assert "confirmation" not in again.stage_timings_s  # on the alarm's footprint
+    phantom = T3_UPPER + np.array([0.0, 0.0, 4.0])
+    flicker.phantoms = [phantom]
+    out = run_cycle(ctx, active)
+    assert "confirmation" in out.stage_timings_s, out.stage_timings_s
+    (gone,) = [nm for nm in out.not_measured if nm.stage == "confirmation"]
+    assert "transient" in gone.reason
+    (m,) = out.measured
+    assert np.allclose(m.obj.X_gcs, T3_UPPER, atol=0.5)  # the alarm keeps the crown's point
+    (row,) = _alarms(rig, kind="clearance", active=True)
+    assert row.id == alarm.id and row.count == 3
+    linked = [r for r in _measurements(rig, out.cycle_id) if r.alarm_id == alarm.id]
+    assert linked and all(abs(r.z_gcs - T3_UPPER[2]) < 0.5 for r in linked)
+    # The dropped point did not join the footprint: the same streak again is confirmed again.
+    flicker.phantoms = [phantom]
+    assert "confirmation" in run_cycle(ctx, active).stage_timings_s
+    _clear_all(rig, active)
+
+
+def test_a_transient_holds_only_the_open_alarm_it_was_on(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    """After the object leaves, streaks that open nothing must not keep its alarm open: a
+    transient of a new alarm, in the left image right beside the open alarm's vertical,
+    holds nothing, and the alarm resolves after resolve_after_n cycles. (Held by image
+    proximity, as other unmeasured candidates are, it never resolved while it rained.)"""
+    flicker = _Flicker([T3_UPPER])
+    ctx = _flicker_context(rig, flicker)
+    run_cycle(ctx, active)
+    (alarm,) = _alarms(rig, kind="clearance", active=True)
+    # A streak 2 m under phase C, 50 m nearer the cameras than the crown.
+    phase = rig.conductors[2].sample(400)
+    streak = phase[np.argmin(np.abs(phase[:, 1] - 180.0))] - np.array([0.0, 0.0, 2.0])
+    cam = active.calibration.left
+    u_crown, u_streak = project(cam, np.array([T3_UPPER, streak]))[:, 0]
+    assert abs(u_streak - u_crown) < FAST.hold_radius_px  # beside the alarm's vertical
+    flicker.points = []  # the tree is gone
+    n = FAST.resolve_after_n
+    for k in range(1, n + 1):
+        flicker.phantoms = [streak]
+        out = run_cycle(ctx, active)
+        (gone,) = [nm for nm in out.not_measured if nm.stage == "confirmation"]
+        assert "transient" in gone.reason and not out.measured
+        (row,) = _alarms(rig, id=alarm.id)
+        assert row.clear_cycles == k, (k, row.clear_cycles)
+    assert row.resolved_at is not None and not _alarms(rig, kind="clearance", active=True)
 
 
 def _clearance_ids(rig: Rig) -> set[int]:

@@ -403,13 +403,20 @@ def test_an_alarm_keeps_its_object_where_it_measured_it_before(t220: ThresholdsC
     tip = replace(obj(clr(distance=3.62), (-4.547, 263.301), cov=cov_tip, height=20.5), group="g")
     first = evaluate_cycle("span1", [hook(255.969)], t220)
     (fp,) = [d.fingerprint for d in first.alarming]
-    assert first.footprints == {fp: Footprint(((-12.786, 255.969),), ())}
+    z_hook = float(hook(255.969).X_gcs[2])
+    assert first.footprints == {fp: Footprint(((-12.786, 255.969),), (), (z_hook,))}
     known = {fp: (-12.786, 255.969)}
     second = evaluate_cycle("span1", [hook(256.2), tip], t220, known=known, footprints={})
     (worst,) = second.alarming
     assert worst.fingerprint == fp and worst.severity == "critical"
     footprint = {fp: first.footprints[fp].extended(second.footprints[fp], 64, 8)}
     assert len(footprint[fp].points_xy) == 3  # both points of the group, one decision stored
+    assert footprint[fp].points_gcs[-1] == (-4.547, 263.301, float(tip.X_gcs[2]))
+    assert Footprint(((0.0, 1.0),)).extended(second.footprints[fp], 64, 8).points_gcs == (
+        (0.0, 1.0),  # heights unknown for one point: the footprint gives (x, y)
+        (-12.786, 256.2),
+        (-4.547, 263.301),
+    )
     assert first.footprints[fp].extended(second.footprints[fp], 2, 8).points_xy == (
         (-12.786, 256.2),
         (-4.547, 263.301),

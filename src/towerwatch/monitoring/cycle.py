@@ -3,7 +3,8 @@
 `run_cycle` goes through the stages of DESIGN.md and times each (`stage_timings_s`: "ptz",
 "capture", "preprocess", "registration", "detection", "measurement", "rules", "snapshot",
 "storage"; a stage that did not run is absent, "preprocess" runs only when the view's
-`[views.preprocess]` is on: see `_Run.process_burst`). The cycle row is committed first
+`[views.preprocess]` is on: see `_Run.process_burst`; "confirmation" runs when an automatic
+detector's alarming point needs a second pair: see `ConfirmParams`). The cycle row is committed first
 ("running"), so a crash leaves a row the daemon marks interrupted at restart; everything the
 cycle found is written at the end in one transaction, so a cycle is never half-written.
 
@@ -32,7 +33,10 @@ it saw may be that alarm's object: alarming and refused measurements hold their 
 (rules), a candidate that could not be measured holds it when it lies within
 `CycleParams.hold_radius_px` of the vertical of the alarm's position or of a point of its
 footprint in the left image, or when its object's box overlaps one of the footprint's boxes
-(`measure.held_by_unmeasured`), and a failed detector holds them all.
+(`measure.held_by_unmeasured`), and a failed detector holds them all. A point the
+confirmation dropped (`ConfirmParams`: not found again on a second pair) holds only the open
+alarm it would have refreshed: a rain streak beside a crane that left must not keep its
+alarm open.
 
 Shutdown: the event is checked between stages (and while waiting for a preset); set before
 the final transaction, the cycle is finished "interrupted" with no alarm written.
@@ -89,6 +93,7 @@ from towerwatch.monitoring.orientation import ReferenceOrientationParams, orient
 from towerwatch.monitoring.rules import (
     DEVICE_CODES,
     CycleResult,
+    Decision,
     DeviceCode,
     DeviceFault,
     Footprint,
@@ -191,15 +196,21 @@ class Preprocessed:
 
 @dataclass(frozen=True)
 class ConfirmParams:
-    """A new clearance alarm from an automatic detector is confirmed on a second pair.
+    """An alarming point of an automatic detector that no earlier cycle vouches for is
+    confirmed on a second pair.
 
     Rain, snow, insects and birds are in one pair and gone from the next: drops near the
     lens are bright streaks that differ between the cameras, and dense stereo pairs some of
     them into "objects" near the conductors (critical alarms from light rain, without this).
     An object that stands is found again where it was: a measured point of the second pair
     within `max_gcs_m` (or `sigma_k` combined sigmas) in GCS and `max_left_px` in the left
-    image. Only new alarms are confirmed (an open alarm's object was, when it opened), and
-    only candidates of the detectors re-run (operator and ML flags are not).
+    image. Only candidates of the detectors re-run are confirmed (operator and ML flags are
+    not). A point that opens a new alarm is a suspect; so is one that refreshes an open
+    alarm from ground its object was never seen on: farther than `max_gcs_m` (or `sigma_k`
+    of its own ground sigma) from every point of the alarm's footprint (a streak inside an
+    open alarm's region refreshed it unconfirmed in 6 of 75 light-rain cycles while only
+    new alarms were confirmed). The object, not the point, vouches: a tree's dense-stereo
+    top wanders over its crown from pair to pair, and stays on its footprint.
     """
 
     delay_s: float = 0.15  # the second pair is grabbed at least this long after the first
@@ -468,6 +479,8 @@ class _Run:
         self.not_measured: list[NotMeasured] = []
         self.known: dict[str, tuple[float, float]] = {}
         self.result: CycleResult | None = None
+        self.suspects: list[tuple[Measured, str]] = []  # (point, its fingerprint) to confirm
+        self.held_by_transients: set[str] = set()  # open alarms unconfirmed points were on
         self.snapshot_path: str | None = None
         self.stage_now = "start"
         self.uid = str(uuid.uuid4())  # the cycle report's (and an unnumbered snapshot's) name
@@ -727,22 +740,66 @@ class _Run:
         )
 
     def needs_confirmation(self) -> bool:
-        """A new clearance alarm stands on candidates of a detector the confirmation re-runs."""
+        """Some alarming point of a detector the confirmation re-runs is a suspect."""
         c = self.params.confirm
         if c is None or self.result is None or self.pair is None or self.calibration is None:
             return False
-        return any(d.fingerprint not in self.known for d in self.result.alarming) and any(
-            m.candidate.source in c.detectors for m in self.measured
-        )
+        self.suspects = self._suspects(c, self.result)
+        return bool(self.suspects)
+
+    def _suspects(self, c: ConfirmParams, result: CycleResult) -> list[tuple[Measured, str]]:
+        """Alarming points of the re-run detectors on a new alarm, or on an open one away
+        from its footprint (earlier cycles' points; this cycle's are not in it yet)."""
+        out: list[tuple[Measured, str]] = []
+        if not result.clearance_evaluated:
+            return out
+        for m, verdict in zip(self.measured, result.verdicts, strict=True):
+            if m.candidate.source not in c.detectors or not isinstance(verdict, Decision):
+                continue
+            fingerprint = verdict.fingerprint
+            if not verdict.alarms or self._vouched(m, fingerprint, c):
+                continue
+            out.append((m, fingerprint))
+        return out
+
+    def _vouched(self, m: Measured, fingerprint: str, c: ConfirmParams) -> bool:
+        """m lies where the open alarm `fingerprint` measured its object before: near a
+        point of its footprint, in 3-D (a streak above a crown is nearer the conductor)."""
+        footprint = self.ctx.alarm_footprints.get(fingerprint)
+        if fingerprint not in self.known or footprint is None or not footprint.points_xy:
+            return False
+        seen = np.array(footprint.points_gcs, dtype=np.float64)
+        k = seen.shape[1]  # 3, or 2 where the heights are not known
+        d_m = seen - np.asarray(m.obj.X_gcs[:k], dtype=np.float64)
+        if np.min(np.linalg.norm(d_m, axis=1)) <= c.max_gcs_m:
+            return True
+        # Within sigma_k of the point's covariance, doubled for the earlier point's own error
+        # (far points scatter by metres in depth, but hardly in height).
+        cov = 2.0 * np.asarray(m.obj.cov_gcs, dtype=np.float64)[:k, :k]
+        try:
+            r2 = np.einsum("ni,ij,nj->n", d_m, np.linalg.inv(cov), d_m)
+        except np.linalg.LinAlgError:
+            return False
+        return bool(np.min(r2) <= c.sigma_k**2)
 
     def confirm(self, active: ActiveCalibration) -> None:
-        """Grab a second pair, detect and measure again with the re-run detectors; the
-        first pair's measurements of those detectors that are not found again go to
-        not_measured ("transient"), and the rules decide anew."""
+        """Grab a second pair, detect and measure again with the re-run detectors; their
+        points not found again go to not_measured ("transient"), and the rules decide anew.
+        Alarming points an open alarm's footprint vouches for are kept (a tree's wandering
+        top must not count as gone). A transient holds only the open alarm it would have
+        refreshed (clear and refused points hold nothing)."""
         c, p = self.params.confirm, self.params
         assert c is not None and self.pair is not None and self.calibration is not None
+        assert self.result is not None
         first_mono = max(self.pair.left.t_mono, self.pair.right.t_mono)
-        mine = [m for m in self.measured if m.candidate.source in c.detectors]
+        suspect = {id(m) for m, _ in self.suspects}
+        mine = [
+            m
+            for m, verdict in zip(self.measured, self.result.verdicts, strict=True)
+            if m.candidate.source in c.detectors
+            and (id(m) in suspect or not (isinstance(verdict, Decision) and verdict.alarms))
+        ]
+        self.held_by_transients = {fp for _, fp in self.suspects if fp in self.known}
         try:
             second = self.ctx.grabber.grab_pair(
                 first_mono + c.delay_s, max_skew_s=p.max_skew_s, timeout_s=p.grab_timeout_s
@@ -764,19 +821,21 @@ class _Run:
         self.candidates, self.measured, self.not_measured = saved
         dt = max(second.left.t_mono, second.right.t_mono) - first_mono
         gone = [m for m in mine if not any(_same_point(m, n, c) for n in seen)]
+        self.held_by_transients = {fp for m, fp in self.suspects if fp in self.known and m in gone}
         self._unconfirmed(
             gone,
             f"transient: not found again in a pair {dt:.2f} s later (rain, snow, a bird?)",
         )
         logger.info(
-            "view %s: confirmation on a pair %.2f s later: %d of %d measured points found "
+            "view %s: confirmation on a pair %.2f s later: %d of %d points found "
             "again (%d measured in it)",
             self.name, dt, len(mine) - len(gone), len(mine), len(seen),
         )  # fmt: skip
         self.rules()
 
     def _unconfirmed(self, gone: list[Measured], reason: str) -> None:
-        """Move measurements to not_measured with the reason (they then hold open alarms)."""
+        """Move measurements to not_measured with the reason (`held` lets them hold only
+        the open alarms they were on: a streak must not keep a crane's alarm open)."""
         if not gone:
             return
         ids = {id(m) for m in gone}
@@ -803,7 +862,12 @@ class _Run:
             params=self.params.rules,
             footprints=footprints,
         )
-        for fingerprint, seen in self.result.footprints.items():
+
+    def remember_footprints(self, result: CycleResult) -> None:
+        """Add this cycle's points to its alarms' footprints (after the confirmation: a
+        suspect must not vouch for itself)."""
+        footprints = self.ctx.alarm_footprints
+        for fingerprint, seen in result.footprints.items():
             before = footprints.get(fingerprint, Footprint())
             footprints[fingerprint] = before.extended(seen, FOOTPRINT_POINTS, FOOTPRINT_BOXES)
 
@@ -892,6 +956,7 @@ class _Run:
             with self.stage("confirmation"):
                 self.confirm(self.active)
         assert self.result is not None
+        self.remember_footprints(self.result)
         if self.result.alarming:
             with self.stage("snapshot"):
                 self.snapshot(self.result, cycle_id)
@@ -924,8 +989,9 @@ class _Run:
             return frozenset(self.known)
         if self.calibration is None:
             return frozenset()
-        return held_by_unmeasured(
-            self.not_measured,
+        unmeasured = [nm for nm in self.not_measured if nm.stage != "confirmation"]
+        return frozenset(self.held_by_transients) | held_by_unmeasured(
+            unmeasured,
             self.known,
             self.calibration.left,
             self.params.hold_radius_px,

@@ -92,16 +92,29 @@ Box = tuple[float, float, float, float]  # u0, v0, u1, v1, left-image pixels
 @dataclass(frozen=True)
 class Footprint:
     """Where earlier cycles saw an open alarm's object: ground points (x, y), metres, and
-    left-image boxes; the newest last."""
+    left-image boxes; the newest last. `heights_m` gives each point's z when every point's
+    is known (else it is empty)."""
 
     points_xy: tuple[tuple[float, float], ...] = ()
     boxes_left: tuple[Box, ...] = ()
+    heights_m: tuple[float, ...] = ()
 
     def extended(self, newer: Footprint, max_points: int, max_boxes: int) -> Footprint:
         """This footprint and a newer one, keeping the newest max_points and max_boxes."""
-        points = (self.points_xy + newer.points_xy)[-max_points:] if max_points > 0 else ()
+        keep = max_points if max_points > 0 else None
+        points = (self.points_xy + newer.points_xy)[-max_points:] if keep else ()
         boxes = (self.boxes_left + newer.boxes_left)[-max_boxes:] if max_boxes > 0 else ()
-        return Footprint(points, boxes)
+        heights: tuple[float, ...] = ()
+        if keep and all(len(f.heights_m) == len(f.points_xy) for f in (self, newer)):
+            heights = (self.heights_m + newer.heights_m)[-max_points:]
+        return Footprint(points, boxes, heights)
+
+    @property
+    def points_gcs(self) -> tuple[tuple[float, ...], ...]:
+        """The points as (x, y, z) when their heights are known, else as (x, y)."""
+        if len(self.heights_m) != len(self.points_xy):
+            return self.points_xy
+        return tuple((x, y, z) for (x, y), z in zip(self.points_xy, self.heights_m, strict=True))
 
 
 @dataclass(frozen=True)
@@ -246,7 +259,12 @@ class CycleResult:
     refusals: tuple[Refusal, ...] = ()
     device: tuple[DeviceDecision, ...] = ()
     _held: frozenset[str] = field(default=frozenset(), repr=False)
-    _points: tuple[tuple[str, tuple[float, float], Box | None], ...] = field(default=(), repr=False)
+    _points: tuple[tuple[str, tuple[float, float, float], Box | None], ...] = field(
+        default=(), repr=False
+    )
+    # One verdict per object passed in, in order (the collapsed `decisions` lose which
+    # object took which fingerprint).
+    verdicts: tuple[Decision | Refusal, ...] = field(default=(), repr=False)
 
     @property
     def alarming(self) -> tuple[Decision, ...]:
@@ -263,14 +281,21 @@ class CycleResult:
         """Per alarming fingerprint, where this cycle saw its object: the ground (x, y) of
         every trusted point (not the refused) under it, and their objects' boxes."""
         alarming = {d.fingerprint for d in self.alarming}
-        points: dict[str, list[tuple[float, float]]] = {}
+        points: dict[str, list[tuple[float, float, float]]] = {}
         boxes: dict[str, list[Box]] = {}
-        for fingerprint, xy, box in self._points:
+        for fingerprint, xyz, box in self._points:
             if fingerprint in alarming:
-                points.setdefault(fingerprint, []).append(xy)
+                points.setdefault(fingerprint, []).append(xyz)
                 if box is not None and box not in boxes.setdefault(fingerprint, []):
                     boxes[fingerprint].append(box)
-        return {fp: Footprint(tuple(xys), tuple(boxes.get(fp, ()))) for fp, xys in points.items()}
+        return {
+            fp: Footprint(
+                tuple((x, y) for x, y, _ in xyz),
+                tuple(boxes.get(fp, ())),
+                tuple(z for _, _, z in xyz),
+            )
+            for fp, xyz in points.items()
+        }
 
     def observations(self, seen_at: datetime) -> list[ClearanceObservation]:
         """Storage DTOs of the alarming decisions."""
@@ -589,7 +614,8 @@ def evaluate_cycle(
     verdicts = _group_fingerprints(objects, verdicts, known_now, footprints, params)
     by_fingerprint: dict[str, Decision] = {}
     refusals: list[Refusal] = []
-    points: list[tuple[str, tuple[float, float], Box | None]] = []
+    final: list[Decision | Refusal] = []
+    points: list[tuple[str, tuple[float, float, float], Box | None]] = []
     placed = dict(known_now)  # grows with this cycle's points, so neighbours share a cell
     for obj, verdict in zip(objects, verdicts, strict=True):
         x, y = float(obj.X_gcs[0]), float(obj.X_gcs[1])
@@ -600,8 +626,9 @@ def evaluate_cycle(
             )
             verdict = replace(verdict, fingerprint=fingerprint)
             placed.setdefault(fingerprint, (x, y))
+        final.append(verdict)
         if isinstance(verdict, Decision):
-            points.append((verdict.fingerprint, (x, y), obj.region_left))
+            points.append((verdict.fingerprint, (x, y, float(obj.X_gcs[2])), obj.region_left))
         if isinstance(verdict, Refusal):
             refusals.append(verdict)
             continue
@@ -615,6 +642,7 @@ def evaluate_cycle(
         refusals=tuple(refusals),
         _held=held,
         _points=tuple(points),
+        verdicts=tuple(final),
     )
 
 
