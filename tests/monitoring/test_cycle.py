@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -834,6 +835,45 @@ def test_fog_is_not_measured_holds_open_alarms_and_is_no_device_fault(
     (still,) = _alarms(rig, kind="clearance", active=True)
     assert still.id == open_alarm.id and still.clear_cycles == 0
     assert _open_device_codes(rig) == {"camera_moved"}  # not shown back on its pose
+    _clear_all(rig, active)
+
+
+def test_a_view_obscured_too_long_opens_view_obscured_until_a_frame_registers(
+    rig: Rig, active: ActiveCalibration
+) -> None:
+    """A view hidden for longer than CycleParams.obscured_alarm_after_s (a day by default: a
+    night is dark) opens a view_obscured device alarm, still without a device fault; a frame
+    that registers resolves it, and a restart starts the count again."""
+    params = replace(FAST, obscured_alarm_after_s=0.5, resolve_after_n=1)
+    ctx = rig.context(params=params)
+    for side in ("left", "right"):
+        rig.sim.cameras[side].faults.update({"fog_density": 0.85})
+    try:
+        rig.flush_frames()
+        first = run_cycle(ctx, active)
+        assert first.outcome == "not_measured" and first.obscured, first.fault
+        assert "view_obscured" not in _open_device_codes(rig)  # not yet long enough
+        time.sleep(0.6)
+        second = run_cycle(ctx, active)
+        assert second.outcome == "not_measured" and second.faults == (), second.fault
+        (alarm,) = _alarms(
+            rig, kind="device", active=True, fingerprint=f"{VIEW}:device:view_obscured"
+        )
+        assert alarm.severity == "warning" and "obscured for" in (alarm.message or "")
+        assert alarm.id in second.alarms_raised
+        run_cycle(ctx, active)
+        (again,) = _alarms(rig, id=alarm.id)
+        assert again.active and again.count == 2
+        restarted = run_cycle(rig.context(params=params), active)  # a new daemon's memory
+        assert restarted.obscured and _alarms(rig, id=alarm.id)[0].count == 2
+    finally:
+        for side in ("left", "right"):
+            rig.sim.cameras[side].faults.update({"fog_density": 0.0})
+        rig.flush_frames()
+    back = run_cycle(ctx, active)
+    assert back.outcome == "clear" and not back.obscured, back.fault
+    assert alarm.id in back.resolved_alarms
+    assert "view_obscured" not in _open_device_codes(rig)
     _clear_all(rig, active)
 
 

@@ -529,7 +529,12 @@ def test_unknown_device_code_is_refused() -> None:
 
 
 def test_resolved_device_codes() -> None:
-    assert resolved_device_codes([]) == {"camera_offline", "camera_moved", "no_active_calibration"}
+    assert resolved_device_codes([]) == {
+        "camera_offline",
+        "camera_moved",
+        "no_active_calibration",
+        "view_obscured",
+    }
     offline = [DeviceFault("camera_offline")]
     assert resolved_device_codes(offline) == frozenset()  # cannot tell it has not moved
     checked = ["no_active_calibration", "camera_offline"]

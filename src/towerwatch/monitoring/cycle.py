@@ -4,9 +4,10 @@
 "capture", "preprocess", "registration", "detection", "measurement", "rules", "snapshot",
 "storage"; a stage that did not run is absent, "preprocess" runs only when the view's
 `[views.preprocess]` is on: see `_Run.process_burst`; "confirmation" runs when an automatic
-detector's alarming point needs a second pair: see `ConfirmParams`). The cycle row is committed first
-("running"), so a crash leaves a row the daemon marks interrupted at restart; everything the
-cycle found is written at the end in one transaction, so a cycle is never half-written.
+detector's alarming point needs a second pair: see `ConfirmParams`). The cycle row is
+committed first ("running"), so a crash leaves a row the daemon marks interrupted at
+restart; everything the cycle found is written at the end in one transaction, so a cycle is
+never half-written.
 
 Fault mapping (`rules.DeviceFault`; the cycle then measures nothing, counts no clear cycle):
 - no active calibration -> "no_active_calibration" (the cameras are not moved);
@@ -95,10 +96,12 @@ from towerwatch.monitoring.rules import (
     CycleResult,
     Decision,
     DeviceCode,
+    DeviceDecision,
     DeviceFault,
     Footprint,
     Refusal,
     RuleParams,
+    device_decisions,
     evaluate_cycle,
     resolved_device_codes,
 )
@@ -206,11 +209,12 @@ class ConfirmParams:
     within `max_gcs_m` (or `sigma_k` combined sigmas) in GCS and `max_left_px` in the left
     image. Only candidates of the detectors re-run are confirmed (operator and ML flags are
     not). A point that opens a new alarm is a suspect; so is one that refreshes an open
-    alarm from ground its object was never seen on: farther than `max_gcs_m` (or `sigma_k`
-    of its own ground sigma) from every point of the alarm's footprint (a streak inside an
-    open alarm's region refreshed it unconfirmed in 6 of 75 light-rain cycles while only
-    new alarms were confirmed). The object, not the point, vouches: a tree's dense-stereo
-    top wanders over its crown from pair to pair, and stays on its footprint.
+    alarm away from where its object was measured: farther than `max_gcs_m`, and than
+    `sigma_k` sigmas of its covariance doubled, from every point of the alarm's footprint
+    (in 3-D; a streak inside an open alarm's region refreshed it unconfirmed in 6 of 75
+    light-rain cycles while only new alarms were confirmed). The object, not the point,
+    vouches: a tree's dense-stereo top wanders over its crown from pair to pair, and stays
+    on its footprint.
     """
 
     delay_s: float = 0.15  # the second pair is grabbed at least this long after the first
@@ -245,8 +249,12 @@ class CycleParams:
     # The calibration's relative orientation updated on its reference pair when it is loaded
     # (monitoring.orientation); None: used as stored.
     orientation: ReferenceOrientationParams | None = ReferenceOrientationParams()
-    # New alarms confirmed on a second pair (rain and the like); None: not confirmed.
+    # Alarming points no open alarm vouches for confirmed on a second pair (rain and the
+    # like); None: not confirmed.
     confirm: ConfirmParams | None = ConfirmParams()
+    # A view whose frames stay obscured this long opens a view_obscured device alarm; a
+    # night is dark (the dome's IR reaches 30 m), so keep it above the longest night.
+    obscured_alarm_after_s: float = 24 * 3600.0
 
     def __post_init__(self) -> None:
         positive = {
@@ -256,6 +264,7 @@ class CycleParams:
             "poll_s": self.poll_s,
             "sigma_px": self.sigma_px,
             "min_sigma_px": self.min_sigma_px,
+            "obscured_alarm_after_s": self.obscured_alarm_after_s,
         }
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):
@@ -393,6 +402,9 @@ class ViewContext:
     alarm_footprints: dict[str, Footprint] = field(default_factory=dict)
     # Alarms raised by reports still queued on disk (the database does not have them yet).
     queued_alarms: dict[str, tuple[float, float]] = field(default_factory=dict)
+    # When the view's frames began to come obscured, without a registered frame since
+    # (memory only: a restart starts the count again).
+    obscured_since: datetime | None = None
 
     @property
     def writer(self) -> StoreAndForward:
@@ -1035,18 +1047,36 @@ class _Run:
             ),
             resolve_after_n=self.params.resolve_after_n,
             device_alarms=tuple(
-                DeviceAlarmRecord(dd.code, dd.severity, dd.message) for dd in result.device
+                DeviceAlarmRecord(dd.code, dd.severity, dd.message)
+                for dd in (*result.device, *self.obscured_too_long(now))
             ),
             resolved_device_codes=tuple(sorted(self.resolved_codes())),
         )
 
+    def obscured_too_long(self, now: datetime) -> tuple[DeviceDecision, ...]:
+        """The view_obscured device alarm, once frames have stayed obscured (in place but
+        hidden) for CycleParams.obscured_alarm_after_s; a registered frame ends the count."""
+        if self.faults:
+            return ()  # a faulted cycle shows neither
+        if not self.obscured:
+            self.ctx.obscured_since = None
+            return ()
+        since = self.ctx.obscured_since = self.ctx.obscured_since or now
+        hidden_s = (now - since).total_seconds()
+        if hidden_s < self.params.obscured_alarm_after_s:
+            return ()
+        sides = ", ".join(sorted(self.obscured))
+        why = f"{sides} camera obscured for {hidden_s / 3600:.1f} h (fog, a covered or dirty lens?)"
+        return device_decisions(self.name, [DeviceFault("view_obscured", why)])
+
     def resolved_codes(self) -> frozenset[DeviceCode]:
         """Device codes this cycle showed back to normal; an obscured frame does not show
-        that its camera is back on its pose."""
+        that its camera is back on its pose, nor that the view is clear again."""
         if not self.obscured:
             return resolved_device_codes(self.faults)
+        unshown = ("camera_moved", "view_obscured")
         return resolved_device_codes(
-            self.faults, checked=[c for c in DEVICE_CODES if c != "camera_moved"]
+            self.faults, checked=[c for c in DEVICE_CODES if c not in unshown]
         )
 
     def persist(self, cycle_id: int | None, result: CycleResult) -> CycleOutcome:

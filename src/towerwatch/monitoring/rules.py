@@ -77,12 +77,20 @@ _SEVERITY_BY_NAME: dict[str, Severity] = {name: name for name in SEVERITIES}
 
 RefusalReason = Literal["non_finite", "bad_covariance", "sigma_too_large", "below_ground"]
 
-DeviceCode = Literal["camera_offline", "camera_moved", "no_active_calibration"]
-DEVICE_CODES: tuple[DeviceCode, ...] = ("camera_offline", "camera_moved", "no_active_calibration")
+DeviceCode = Literal["camera_offline", "camera_moved", "no_active_calibration", "view_obscured"]
+DEVICE_CODES: tuple[DeviceCode, ...] = (
+    "camera_offline",
+    "camera_moved",
+    "no_active_calibration",
+    "view_obscured",
+)
 DEFAULT_DEVICE_SEVERITY: dict[str, Severity] = {
     "camera_offline": "critical",  # the view is blind
     "camera_moved": "warning",  # measurements withheld until the pose is restored
     "no_active_calibration": "warning",  # nothing can be measured until staff calibrate
+    # In place but hidden (fog, a covered or dirty lens) for longer than a night: not a
+    # fault of the cycle (it still runs), a sign someone should look.
+    "view_obscured": "warning",
 }
 
 
@@ -684,7 +692,7 @@ def resolved_device_codes(
     that is offline cannot show it has not moved).
 
     >>> sorted(resolved_device_codes([]))
-    ['camera_moved', 'camera_offline', 'no_active_calibration']
+    ['camera_moved', 'camera_offline', 'no_active_calibration', 'view_obscured']
     >>> sorted(resolved_device_codes([DeviceFault("camera_moved")], checked=["camera_offline"]))
     ['camera_offline']
     """
