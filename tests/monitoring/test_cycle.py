@@ -663,6 +663,7 @@ def test_a_point_off_an_open_alarms_footprint_is_confirmed_one_on_it_is_not(
     (benchmarks/run_rain.py). A point that falls inside an open alarm but away from where
     its object was measured (here above the crown, nearer phase C) is confirmed on a second
     pair and dropped; the crown, on the alarm's footprint, needs no second pair."""
+    _clear_all(rig, active)  # whatever an earlier test left open
     flicker = _Flicker([T3_UPPER])
     ctx = _flicker_context(rig, flicker)
     first = run_cycle(ctx, active)
@@ -695,6 +696,7 @@ def test_a_transient_holds_only_the_open_alarm_it_was_on(
     transient of a new alarm, in the left image right beside the open alarm's vertical,
     holds nothing, and the alarm resolves after resolve_after_n cycles. (Held by image
     proximity, as other unmeasured candidates are, it never resolved while it rained.)"""
+    _clear_all(rig, active)  # whatever an earlier test left open
     flicker = _Flicker([T3_UPPER])
     ctx = _flicker_context(rig, flicker)
     run_cycle(ctx, active)
@@ -844,6 +846,7 @@ def test_a_view_obscured_too_long_opens_view_obscured_until_a_frame_registers(
     """A view hidden for longer than CycleParams.obscured_alarm_after_s (a day by default: a
     night is dark) opens a view_obscured device alarm, still without a device fault; a frame
     that registers resolves it, and a restart starts the count again."""
+    _clear_all(rig, active)  # whatever an earlier test left open
     params = replace(FAST, obscured_alarm_after_s=0.5, resolve_after_n=1)
     ctx = rig.context(params=params)
     for side in ("left", "right"):
