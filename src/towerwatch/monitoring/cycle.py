@@ -982,10 +982,9 @@ class _Run:
         """(outcome, fault text) of a completed cycle."""
         if self.faults:
             return "device_fault", "; ".join(d.message for d in result.device)
-        notes = "; ".join(
-            [f"{side} camera: {why}" for side, why in self.obscured.items()]
-            + [unmeasured_notes(self.detector_errors, self.not_measured, result.refusals)]
-        ).strip("; ")
+        parts = [f"{side} camera: {why}" for side, why in self.obscured.items()]
+        parts.append(unmeasured_notes(self.detector_errors, self.not_measured, result.refusals))
+        notes = "; ".join(part for part in parts if part)
         text = notes[:_MAX_FAULT_TEXT] or None
         if result.alarming:
             return "alarm", text

@@ -109,7 +109,7 @@ class Footprint:
 
     def extended(self, newer: Footprint, max_points: int, max_boxes: int) -> Footprint:
         """This footprint and a newer one, keeping the newest max_points and max_boxes."""
-        keep = max_points if max_points > 0 else None
+        keep = max_points > 0
         points = (self.points_xy + newer.points_xy)[-max_points:] if keep else ()
         boxes = (self.boxes_left + newer.boxes_left)[-max_boxes:] if max_boxes > 0 else ()
         heights: tuple[float, ...] = ()
